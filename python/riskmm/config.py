@@ -1,0 +1,409 @@
+"""Configuration: one dataclass ``Config(data, model, train)`` and :func:`load_config` (DESIGN §6).
+
+The shipped configs live in the package (``riskmm/configs/<name>.yaml``): ``demo`` (sized for ~10
+minutes of CPU training on 2 cores) and ``paper`` (the paper's settings). A YAML file holds up to
+three sections, ``data`` (:class:`riskmm.data.SampleConfig`), ``model`` (:class:`ModelConfig`) and
+``train`` (:class:`TrainConfig`); a key that is not given keeps the dataclass default. Overrides are
+``"section.key=value"`` strings whose value is parsed as YAML (``"model.fusion=fcooper"``,
+``"train.lr=1e-3"``, ``"data.voxel_size=[0.8, 0.8, 12]"``).
+
+Every key is checked: an unknown key or a value of the wrong type raises ``ValueError`` naming the
+key (``model.fusoin: unknown key``); range checks live in each dataclass's ``__post_init__`` and
+name the field too. Lists become tuples where the field is a tuple.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import yaml
+
+from riskmm.data.sample import SampleConfig
+
+FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
+PLANNER_KINDS = ("mpc", "cnn", "modular")
+MPH = 0.44704  # m/s
+
+
+@dataclass
+class ModelConfig:
+    """Settings of :class:`riskmm.models.RiskMM` (defaults: the paper-scale model).
+
+    Grids: pillars use ``data.voxel_size`` over ``data.pc_range`` in each agent's own frame; the
+    backbone's output (stride ``backbone_out_stride`` w.r.t. the pillar grid) is the fusion grid,
+    and its cell size must equal ``data.bev_resolution`` (the occupancy / flow target grid), which
+    :class:`Config` checks.
+    """
+
+    # --- scenario awareness (paper Sec. III-A) ---
+    channels: int = 64  # C: feature channels of F_l .. F_p
+    pfn_channels: int = 64  # PillarVFE output channels
+    backbone_layers: tuple[int, ...] = (3, 5, 8)  # conv layers per block (PointPillars RPN)
+    backbone_strides: tuple[int, ...] = (2, 2, 2)
+    backbone_channels: tuple[int, ...] = (64, 128, 256)
+    upsample_strides: tuple[float, ...] = (1, 2, 4)  # per block, relative to that block's output
+    upsample_channels: tuple[int, ...] = (128, 128, 128)
+    backbone_out_stride: int = 2  # stride of the fused feature w.r.t. the pillar grid
+    temporal_heads: int = 4
+    temporal_downsample: int = 1  # temporal MHSA runs at this extra stride (1 = full grid)
+    compression_ratio: int = 2  # r: C -> C/r channels on the wire
+    share_dtype: str = "float16"  # bits are counted at this dtype of the compressed tensor
+    fusion: str = "riskmm"  # one of FUSION_KINDS
+    fusion_heads: int = 4
+    use_map: bool = True
+    map_channels: int = 64
+    map_heads: int = 4
+    # --- detection / prediction heads ---
+    # Anchor sizes (length, width, height) and centre z per class of riskmm.data.CLASS_NAMES
+    # (vehicle, truck, pedestrian); two yaws each (0, 90 degrees), as OpenCOOD's PointPillars.
+    anchor_sizes: tuple[tuple[float, float, float], ...] = (
+        (3.9, 1.6, 1.56),
+        (8.0, 3.0, 3.0),
+        (0.8, 0.6, 1.73),
+    )
+    anchor_z: tuple[float, ...] = (-1.0, -0.6, -0.9)
+    anchor_yaws: tuple[float, ...] = (0.0, math.pi / 2)
+    pos_iou: float = 0.6  # anchor-GT BEV IoU for a positive
+    neg_iou: float = 0.45  # below this a negative
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    score_threshold: float = 0.2
+    nms_iou: float = 0.15
+    max_detections: int = 100
+    det_weight: float = 1.0
+    box_weight: float = 2.0
+    dir_weight: float = 0.2
+    pred_weight: float = 1.0
+    # --- risk recognition and planning (paper Sec. III-B/C) ---
+    occupancy_weight: float = 1.0
+    flow_weight: float = 1.0
+    risk_heads: int = 4
+    risk_queries: str = "gt"  # vehicles for the risk map in training: "gt" or "detections"
+    cost_hidden: int = 64
+    r_floor: float = 1e-3  # smallest eigenvalue of each R_k
+    q_floor: float = 0.0
+    planner: str = "mpc"  # one of PLANNER_KINDS: the learned MPC, the CNN baseline, the modular
+    v_max: float = 80.0 * MPH  # m/s, the paper's speed constraint
+    u_min: tuple[float, float] | None = None  # optional control bounds (a m/s², δ rad)
+    u_max: tuple[float, float] | None = None
+    relinearize: bool = False  # re-solve once around the solved speeds
+    plan_weight: float = 1.0
+    collision_penalty: float = 0.0  # > 0: RiskMM* (safety-reinforced)
+
+    def __post_init__(self):
+        if self.fusion not in FUSION_KINDS:
+            raise ValueError(f"fusion: expected one of {FUSION_KINDS}, got {self.fusion!r}")
+        if self.planner not in PLANNER_KINDS:
+            raise ValueError(f"planner: expected one of {PLANNER_KINDS}, got {self.planner!r}")
+        if self.share_dtype not in ("float16", "float32"):
+            raise ValueError(
+                f"share_dtype: expected 'float16' or 'float32', got {self.share_dtype!r}"
+            )
+        if self.risk_queries not in ("gt", "detections"):
+            raise ValueError(
+                f"risk_queries: expected 'gt' or 'detections', got {self.risk_queries!r}"
+            )
+        for name in (
+            "channels",
+            "pfn_channels",
+            "backbone_out_stride",
+            "temporal_heads",
+            "temporal_downsample",
+            "compression_ratio",
+            "fusion_heads",
+            "map_channels",
+            "map_heads",
+            "risk_heads",
+            "cost_hidden",
+            "max_detections",
+        ):
+            _check_int(name, getattr(self, name), 1)
+        n = len(self.backbone_layers)
+        for name in (
+            "backbone_strides",
+            "backbone_channels",
+            "upsample_strides",
+            "upsample_channels",
+        ):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name}: needs {n} entries, one per backbone block")
+        if self.channels % self.compression_ratio:
+            raise ValueError("compression_ratio: must divide channels")
+        for name, heads in (
+            ("temporal_heads", self.temporal_heads),
+            ("fusion_heads", self.fusion_heads),
+            ("risk_heads", self.risk_heads),
+        ):
+            if self.channels % heads:
+                raise ValueError(f"{name}: must divide channels ({self.channels})")
+        if self.map_channels % self.map_heads:
+            raise ValueError("map_heads: must divide map_channels")
+        if len(self.anchor_z) != len(self.anchor_sizes):
+            raise ValueError("anchor_z: needs one entry per anchor size")
+        if not 0 <= self.neg_iou <= self.pos_iou <= 1:
+            raise ValueError("neg_iou / pos_iou: need 0 <= neg_iou <= pos_iou <= 1")
+        for name in (
+            "det_weight",
+            "box_weight",
+            "dir_weight",
+            "pred_weight",
+            "occupancy_weight",
+            "flow_weight",
+            "plan_weight",
+            "collision_penalty",
+            "q_floor",
+        ):
+            _check_real(name, getattr(self, name), 0.0)
+        _check_real("r_floor", self.r_floor, 0.0, strict=True)
+        _check_real("v_max", self.v_max, 0.0, strict=True)
+        if (self.u_min is None) != (self.u_max is None):
+            raise ValueError("u_min / u_max: give both or neither")
+        if self.u_min is not None and any(
+            lo >= hi for lo, hi in zip(self.u_min, self.u_max, strict=True)
+        ):
+            raise ValueError("u_min / u_max: u_min must be below u_max")
+
+    @property
+    def num_anchors(self) -> int:
+        """Anchors per BEV cell (sizes × yaws)."""
+        return len(self.anchor_sizes) * len(self.anchor_yaws)
+
+
+@dataclass
+class TrainConfig:
+    """Settings of ``riskmm train`` (DESIGN §7; defaults: the paper's optimiser and schedule)."""
+
+    steps_stage1: int = 1000  # optimiser steps of stage 1 (scenario awareness alone)
+    steps_stage2: int = 1000  # optimiser steps of stage 2 (whole pipeline)
+    epochs_stage1: int | None = None  # if set, replaces steps_stage1 (epochs × batches per epoch)
+    epochs_stage2: int | None = None
+    end_to_end: bool = False  # True: no stage 1, the whole pipeline from the start (Table III)
+    batch_size: int = 2
+    lr: float = 2e-4
+    lr_min_ratio: float = 0.05  # cosine annealing floor, × lr
+    weight_decay: float = 0.01
+    warmup_steps: int = 0
+    grad_clip: float | None = 10.0  # max gradient norm; None disables
+    seed: int = 0
+    checkpoint_every: int = 100  # steps
+    log_every: int = 1
+    num_threads: int | None = None  # torch threads (None: torch's default)
+    num_workers: int = 0  # DataLoader workers; 0 with samples in memory (in_memory)
+    in_memory: bool = False  # build every sample once and train from memory
+    eval_every: int | None = None
+
+    def __post_init__(self):
+        for name in ("steps_stage1", "steps_stage2", "warmup_steps", "num_workers", "seed"):
+            _check_int(name, getattr(self, name), 0)
+        for name in ("batch_size", "checkpoint_every", "log_every"):
+            _check_int(name, getattr(self, name), 1)
+        for name in ("epochs_stage1", "epochs_stage2", "num_threads", "eval_every"):
+            if getattr(self, name) is not None:
+                _check_int(name, getattr(self, name), 1)
+        _check_real("lr", self.lr, 0.0, strict=True)
+        _check_real("lr_min_ratio", self.lr_min_ratio, 0.0)
+        if self.lr_min_ratio > 1:
+            raise ValueError(f"lr_min_ratio: must be <= 1, got {self.lr_min_ratio!r}")
+        _check_real("weight_decay", self.weight_decay, 0.0)
+        if self.grad_clip is not None:
+            _check_real("grad_clip", self.grad_clip, 0.0, strict=True)
+
+
+@dataclass
+class Config:
+    """The whole configuration: ``data`` (samples), ``model``, ``train``."""
+
+    data: SampleConfig = field(default_factory=SampleConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self):
+        pillar = self.data.voxel_size[0]
+        if abs(self.data.voxel_size[0] - self.data.voxel_size[1]) > 1e-9:
+            raise ValueError("data.voxel_size: pillars must be square in x and y")
+        fused = pillar * self.model.backbone_out_stride
+        if abs(fused - self.data.bev_resolution) > 1e-6:
+            raise ValueError(
+                f"data.bev_resolution: must equal data.voxel_size[0] × model.backbone_out_stride "
+                f"= {fused:g} m (the fused feature grid is the target grid), got "
+                f"{self.data.bev_resolution:g}"
+            )
+
+    def to_dict(self) -> dict:
+        """Plain Python (lists, numbers, strings): what ``config.yaml`` of a run holds."""
+        return {name: _plain(dataclasses.asdict(getattr(self, name))) for name in _SECTIONS}
+
+    def save(self, path: str | os.PathLike) -> None:
+        with open(path, "w") as f:
+            yaml.safe_dump(self.to_dict(), f, sort_keys=False)
+
+
+_SECTIONS = {"data": SampleConfig, "model": ModelConfig, "train": TrainConfig}
+
+
+def shipped_configs() -> list[str]:
+    """Names of the configs shipped inside the package (``demo``, ``paper``)."""
+    root = resources.files("riskmm") / "configs"
+    return sorted(p.name[: -len(".yaml")] for p in root.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_config(
+    name_or_path: str | os.PathLike = "demo", overrides: typing.Iterable[str] = ()
+) -> Config:
+    """A :class:`Config` from a shipped name (``"demo"``, ``"paper"``) or a YAML path, with
+    ``"section.key=value"`` overrides applied in order. Raises ``ValueError`` naming the key for an
+    unknown key or a bad value, and naming the file for a missing or unreadable one."""
+    raw = _read_yaml(name_or_path)
+    if isinstance(overrides, str):
+        raise ValueError("overrides: expected a list of 'section.key=value' strings, got one str")
+    for item in overrides:
+        if not isinstance(item, str) or "=" not in item:
+            raise ValueError(f"overrides: expected 'section.key=value', got {item!r}")
+        key, _, text = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not dot or section not in _SECTIONS or not name:
+            raise ValueError(f"{key.strip()}: expected data.<key>, model.<key> or train.<key>")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ValueError(f"{key.strip()}: cannot parse value {text!r}: {e}") from None
+        raw.setdefault(section, {})[name] = value
+    return config_from_dict(raw)
+
+
+def config_from_dict(raw: dict) -> Config:
+    """A :class:`Config` from nested plain values (a YAML document), checked key by key."""
+    if not isinstance(raw, dict):
+        raise ValueError(f"config: expected a mapping of sections, got {type(raw).__name__}")
+    unknown = set(raw) - set(_SECTIONS)
+    if unknown:
+        raise ValueError(f"{sorted(unknown)[0]}: unknown section (expected data, model, train)")
+    parts = {}
+    for section, cls in _SECTIONS.items():
+        values = raw.get(section) or {}
+        if not isinstance(values, dict):
+            raise ValueError(f"{section}: expected a mapping, got {type(values).__name__}")
+        hints = typing.get_type_hints(cls)
+        names = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for name, value in values.items():
+            if name not in names:
+                raise ValueError(f"{section}.{name}: unknown key")
+            kwargs[name] = _coerce(f"{section}.{name}", value, hints[name])
+        try:
+            parts[section] = cls(**kwargs)
+        except ValueError as e:
+            raise ValueError(f"{section}.{e}") from None
+    return Config(**parts)
+
+
+def _read_yaml(name_or_path) -> dict:
+    text_name = os.fspath(name_or_path)
+    if text_name in shipped_configs():
+        text = (resources.files("riskmm") / "configs" / f"{text_name}.yaml").read_text()
+        where = f"shipped config {text_name!r}"
+    else:
+        if not os.path.isfile(text_name):
+            raise ValueError(
+                f"{text_name}: no such config file "
+                f"(shipped configs: {', '.join(shipped_configs())})"
+            )
+        with open(text_name) as f:
+            text = f.read()
+        where = text_name
+    try:
+        raw = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        raise ValueError(f"{where}: not valid YAML: {e}") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: expected a mapping of sections")
+    return raw
+
+
+def _coerce(key: str, value: Any, hint: Any) -> Any:
+    """Checks ``value`` against the field's annotation; lists become tuples for tuple fields."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(key, value, a)
+            except ValueError as e:
+                errors.append(str(e))
+        raise ValueError(errors[0] if errors else f"{key}: bad value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{key}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(key, v, args[0]) for v in value)
+        if len(args) != len(value):
+            raise ValueError(f"{key}: expected {len(args)} entries, got {len(value)}")
+        return tuple(_coerce(key, v, a) for v, a in zip(value, args, strict=True))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, str):  # YAML 1.1 reads "1e-3" (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise ValueError(f"{key}: expected a number, got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{key}: expected a finite number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{key}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _check_int(name: str, v: Any, low: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        raise ValueError(f"{name}: must be an int >= {low}, got {v!r}")
+
+
+def _check_real(name: str, v: Any, low: float, strict: bool = False) -> None:
+    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if not ok or v < low or (strict and v == low):
+        rel = ">" if strict else ">="
+        raise ValueError(f"{name}: must be a finite number {rel} {low:g}, got {v!r}")
+
+
+def _plain(v):
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+__all__ = [
+    "FUSION_KINDS",
+    "PLANNER_KINDS",
+    "Config",
+    "ModelConfig",
+    "TrainConfig",
+    "config_from_dict",
+    "load_config",
+    "shipped_configs",
+]
