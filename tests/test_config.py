@@ -1,6 +1,7 @@
 """riskmm.config: shipped configs load, overrides apply, bad keys and values name the key."""
 
 import pytest
+import torch
 
 from riskmm.config import Config, config_from_dict, load_config, shipped_configs
 
@@ -61,3 +62,29 @@ def test_missing_file_names_it(tmp_path):
     bad.write_text("model: [1, 2\n")
     with pytest.raises(ValueError, match="bad.yaml"):
         load_config(bad)
+
+
+def test_toy_batch_is_consistent():
+    """The toy batch (model shape tests) follows collate's layout: cloud indices, masks, grids."""
+    from riskmm.data import toy_batch
+
+    cfg = load_config("demo").data
+    b = toy_batch(cfg, batch_size=2, agents=3, boxes=4)
+    th, a = cfg.history, 3
+    assert b["agent_mask"].tolist() == [[True, True, True], [True, True, False]]
+    clouds = set(b["point_cloud"].unique().tolist())
+    assert clouds == {
+        c
+        for bb in range(2)
+        for aa in range(3 - bb)
+        for c in [(bb * a + aa) * th + k for k in range(th)]
+    }
+    assert b["occupancy"].shape[-2:] == cfg.bev_grid().shape
+    # The points of agent 1 land on the GT boxes after agent_to_ego (up to the ground points).
+    sel = b["point_cloud"] == (0 * a + 1) * th
+    p = b["points"][sel, :3].double()
+    t = b["agent_to_ego"][0, 1].double()
+    ego = p @ t[:3, :3].T + t[:3, 3]
+    above = ego[:, 2] > -1.75
+    d = torch.cdist(ego[above, :2], b["gt_boxes"][0, :, :2].double()).min(1).values
+    assert float(d.max()) < 2.5

@@ -5,6 +5,7 @@ training-sample builder. This file is a plain list of re-exports (one block per 
 from riskmm.data.raster import BevGrid, gather_cell_map, occupancy_flow, rasterize_boxes
 from riskmm.data.sample import SampleConfig, V2XSampleDataset, collate, make_loader
 from riskmm.data.synth import SynthConfig, generate_dataset
+from riskmm.data.toy import toy_batch
 from riskmm.data.transforms import invert, relative, transform_points, x_to_world, yaw_of
 from riskmm.data.v2xpnp import (
     CLASS_NAMES,
