@@ -38,7 +38,7 @@ from riskmm.data import (
 )
 from riskmm.data.raster import map_cell_features, map_segments, resample_polyline
 from riskmm.data.sample import _noisy_pose
-from riskmm.data.transforms import invert
+from riskmm.data.transforms import invert, transform_points
 from riskmm.data.v2xpnp import Frame
 
 # ---------------------------------------------------------------------------------------------
@@ -244,6 +244,7 @@ def make_scene(root, name="scene_a", split="train"):
                 [
                     np.concatenate([marks, np.full((len(marks), 1), 0.9)], 1),
                     np.concatenate([noise, rng.uniform(0, 0.5, (20, 1))], 1),
+                    [[100.0, 0.0, 0.0, 0.7], [0.0, 0.0, -20.0, 0.7]],  # outside the voxel grid
                 ]
             ).astype(np.float32)
             suffix = ".bin" if aid < 0 else ".pcd"
@@ -292,35 +293,40 @@ def test_sample_frames_and_targets(scene_root):
     assert s["agent_is_cav"].tolist() == [True, False, True]
     assert s["agent_hist_valid"].all()
     np.testing.assert_allclose(s["agent_time_offset"][0], [0, 0.5, 1.0, 1.5, 2.0])
-    # Agent poses in the ego frame at t, per history frame (frame k at t - 5k).
-    for k in range(5):
-        tk = (t - 5 * k) * 0.1
-        np.testing.assert_allclose(s["agent_pose"][0, k], [8 * tk - ex, 0, 0], atol=1e-5)
-        np.testing.assert_allclose(s["agent_pose"][2, k], [-10 + 7 * tk - ex, 3.5, 0], atol=1e-5)
-        np.testing.assert_allclose(s["agent_pose"][1, k], [25 - ex, 15, -math.pi / 2], atol=1e-5)
+    # One transform per agent: its latest frame (here t) -> the ego frame at t.
+    np.testing.assert_allclose(s["agent_pose"][0], [0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(s["agent_pose"][2], [-10 + 7 * 2.5 - ex, 3.5, 0], atol=1e-5)
+    np.testing.assert_allclose(s["agent_pose"][1], [25 - ex, 15, -math.pi / 2], atol=1e-5)
+    assert s["agent_to_ego"].shape == (3, 4, 4) and s["agent_pose"].shape == (3, 3)
+    assert torch.equal(s["agent_to_ego"][0], torch.eye(4))
     np.testing.assert_allclose(
-        s["agent_to_ego"][2, 0].numpy(),
+        s["agent_to_ego"][2].numpy(),
         [[1, 0, 0, -10 + 7 * 2.5 - ex], [0, 1, 0, 3.5], [0, 0, 1, 0], [0, 0, 0, 1]],
         atol=1e-5,
     )
     # Every cloud is in its agent's frame at its latest time: the landmarks, warped with
-    # agent_to_ego[:, 0], land where they are in the ego frame, whichever history frame saw them.
-    feats, coords, npts = s["pillar_features"], s["pillar_coords"], s["pillar_num_points"]
-    assert feats.shape[1:] == (32, 10) and coords.shape[1] == 4
+    # agent_to_ego, land where they are in the ego frame, whichever history frame saw them.
+    pts, cloud = s["points"], s["point_cloud"]
+    assert pts.dtype == torch.float32 and pts.shape[1] == 4 and cloud.dtype == torch.int64
+    assert cloud.shape == (len(pts),) and (cloud[1:] >= cloud[:-1]).all()
     marks_ego = LANDMARKS - [ex, 0.0, 1.9]
     th = 5
     for c in range(len(s["agent_ids"]) * th):
         a = c // th
-        rows = coords[:, 0] == c
-        pts = feats[rows].reshape(-1, 10)
-        valid = (torch.arange(32)[None, :] < npts[rows][:, None]).reshape(-1)
-        pts = pts[valid]
-        mk = pts[(pts[:, 3] - 0.9).abs() < 1e-6, :3].double().numpy()
-        t_a = s["agent_to_ego"][a, 0].double().numpy()
+        mine = pts[cloud == c]
+        assert 23 <= len(mine) <= 24, c  # 20 noise points + the landmarks inside the grid
+        mk = mine[(mine[:, 3] - 0.9).abs() < 1e-6, :3].double().numpy()
+        t_a = s["agent_to_ego"][a].double().numpy()
         mk_ego = mk @ t_a[:3, :3].T + t_a[:3, 3]
-        assert len(mk_ego) >= 3, c  # landmarks inside the agent's pillar range
+        assert len(mk_ego) >= 3, c  # landmarks inside the agent's voxel grid
         for m in mk_ego:
             assert np.min(np.linalg.norm(marks_ego - m, axis=1)) < 1e-3, (c, m)
+    # Only points of the voxel grid are kept: every cloud's two far points (intensity 0.7) are not.
+    assert not ((pts[:, 3] - 0.7).abs() < 1e-6).any()
+    lo, hi = np.array(CFG.pc_range[:3]), np.array(CFG.pc_range[3:])
+    assert ((pts[:, :3].numpy() >= lo - 1e-3) & (pts[:, :3].numpy() <= hi + 1e-3)).all()
+    for old in ("pillar_features", "pillar_coords", "pillar_num_points", "pillar_voxels"):
+        assert old not in s
     # Ground truth at t: union of annotations (the bus comes from the infrastructure), ego removed.
     assert s["gt_ids"].tolist() == [11, 20, 21, 22]
     tsec = t * 0.1
@@ -418,9 +424,8 @@ def test_yawed_ego_rotates_boxes_into_its_frame(tmp_path):
     np.testing.assert_allclose(sm["veh_pose"][0].numpy(), [0, 0, 0], atol=1e-6)
     np.testing.assert_allclose(sm["veh_future"][0].numpy(), 0.0, atol=1e-5)  # the ego stands
     # The cloud's single point is in the ego frame already (identity history transforms).
-    f = sm["pillar_features"]
-    assert f.shape[-1] == 10 and sm["pillar_num_points"].sum() == 5
-    np.testing.assert_allclose(f[0, 0, :4].numpy(), [5.0, 1.0, -1.0, 0.5])
+    assert sm["point_cloud"].tolist() == [0, 1, 2, 3, 4]
+    np.testing.assert_allclose(sm["points"].numpy(), [[5.0, 1.0, -1.0, 0.5]] * 5)
 
 
 def test_workers_give_identical_samples(scene_root):
@@ -449,40 +454,97 @@ def check_same_batches(r0, r1):
                 assert b0[k] == b1[k], k
 
 
-def test_raw_voxels_option(scene_root):
-    from riskmm.ops import pillar_point_features
+def _voxels(points: torch.Tensor, cfg: SampleConfig):
+    from riskmm.ops import voxelize
 
-    full = V2XSampleDataset(scene_root, "train", CFG)[0]
-    cfg = SampleConfig(map_resolution=3.2, map_max_distance=10.0, point_features=False)
-    raw = V2XSampleDataset(scene_root, "train", cfg)[0]
-    assert "pillar_features" not in raw and raw["pillar_voxels"].shape[1:] == (32, 4)
-    feats = pillar_point_features(
-        raw["pillar_voxels"], raw["pillar_num_points"], raw["pillar_coords"],
-        voxel_size=cfg.voxel_size, pc_range=cfg.pc_range,
-    )  # fmt: skip
-    assert torch.equal(feats, full["pillar_features"])
-    assert "pillar_voxels" in collate([raw, raw])
+    return voxelize(
+        points, voxel_size=cfg.voxel_size, pc_range=cfg.pc_range, max_points=64, max_voxels=10**6
+    )
+
+
+def test_cropping_keeps_every_point_the_voxeliser_keeps(scene_root):
+    """Points hugging the grid's faces (within a few float32 ulps), outside, inside and
+    non-finite: voxelising the cropped cloud gives exactly the voxels of the full one."""
+    cfg = SampleConfig(voxel_size=(0.4, 0.4, 12.0), pc_range=(-70.4, -40.0, -8.0, 70.4, 40.0, 4.0))
+    ds = V2XSampleDataset(scene_root, "train", cfg)
+    rng = np.random.default_rng(5)
+    lo, hi = np.array(cfg.pc_range[:3], np.float32), np.array(cfg.pc_range[3:], np.float32)
+    pts = rng.uniform(lo - 2, hi + 2, size=(4000, 3)).astype(np.float32)
+    for axis in range(3):  # pin a third of the points to a face, nudged by a few ulps
+        face = rng.integers(0, 3, 4000) == axis
+        side = np.where(rng.uniform(size=4000) < 0.5, lo[axis], hi[axis])
+        ulps = rng.integers(-4, 5, 4000).astype(np.float32)
+        pts[face, axis] = (side + ulps * np.spacing(side))[face]
+    cloud = np.concatenate([pts, rng.uniform(0, 1, (4000, 1)).astype(np.float32)], 1)
+    cloud[:5, 0] = np.nan
+    cloud[5:8, 3] = np.inf
+    kept = ds._crop(cloud)
+    assert 0 < len(kept) < len(cloud) and np.isfinite(kept).all()
+    full, cropped = _voxels(torch.from_numpy(cloud), cfg), _voxels(torch.from_numpy(kept), cfg)
+    for a, b in zip(full, cropped, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_points_voxelise_like_the_files(scene_root):
+    """The sample's cloud of a moving agent's history frame equals its file moved into the
+    agent's latest frame, as far as the voxeliser can tell (same voxels, same points)."""
+    from riskmm.data import read_frame, read_points
+
+    ds = V2XSampleDataset(scene_root, "train", CFG)
+    s = ds[1]  # t = 25
+    a = s["agent_ids"].tolist().index(2)
+    d = scene_root / "train" / "scene_a" / "2"
+    latest = read_frame(d / "000025.yaml").lidar_to_world
+    for k in (0, 2):
+        hist = read_frame(d / f"{25 - 5 * k:06d}.yaml").lidar_to_world
+        raw = read_points(d / f"{25 - 5 * k:06d}.pcd")
+        moved = transform_points(invert(latest) @ hist, raw)
+        mine = s["points"][s["point_cloud"] == a * 5 + k]
+        for x, y in zip(_voxels(torch.from_numpy(moved), CFG), _voxels(mine, CFG), strict=True):
+            torch.testing.assert_close(x, y, rtol=0, atol=1e-5)
 
 
 def test_collate_offsets_and_padding(scene_root):
     ds = V2XSampleDataset(scene_root, "train", CFG)
-    s0, s1 = ds[0], ds[3]
-    b = collate([s0, s1])
-    a0 = len(s0["agent_ids"])
-    assert b["record_len"].tolist() == [a0, len(s1["agent_ids"])]
-    assert b["agent_sample"].tolist() == [0] * a0 + [1] * len(s1["agent_ids"])
-    m0 = len(s0["pillar_coords"])
-    assert torch.equal(b["pillar_coords"][:m0], s0["pillar_coords"])
-    assert torch.equal(b["pillar_coords"][m0:, 0], s1["pillar_coords"][:, 0] + a0 * 5)
-    p0 = len(s0["map_polylines"])
-    i1 = b["map_cell_index"][1]
-    assert torch.equal(i1[i1 >= 0] - p0, s1["map_cell_index"][s1["map_cell_index"] >= 0])
-    assert b["occupancy"].shape == (2, 7, 100, 176)
+    s0 = ds[0]
+    s1 = V2XSampleDataset(scene_root, "train", replace(CFG, max_agents=2))[3]  # fewer agents
+    a0, a1 = len(s0["agent_ids"]), len(s1["agent_ids"])
+    assert (a0, a1) == (3, 2)
+    b = collate([s1, s0])  # the smaller sample first: its rows are padded
+    assert b["agent_mask"].tolist() == [[True, True, False], [True, True, True]]
+    assert b["agent_ids"].shape == (2, 3) and b["agent_ids"][0, 2] == 0
+    assert b["agent_to_ego"].shape == (2, 3, 4, 4)
+    assert torch.equal(b["agent_to_ego"][0, 2], torch.eye(4))  # padded agent: the identity
+    assert torch.equal(b["agent_to_ego"][1], s0["agent_to_ego"])
+    assert b["agent_hist_valid"].shape == (2, 3, 5) and not b["agent_hist_valid"][0, 2].any()
+    assert b["agent_time_offset"].shape == (2, 3, 5) and b["agent_pose"].shape == (2, 3, 3)
+    assert "record_len" not in b and "agent_sample" not in b
+    # Points: concatenated; cloud (b * A + a) * T_h + k with the padded A = 3.
+    n1 = len(s1["points"])
+    assert torch.equal(b["points"], torch.cat([s1["points"], s0["points"]]))
+    assert torch.equal(b["point_cloud"][:n1], s1["point_cloud"])
+    assert torch.equal(b["point_cloud"][n1:], s0["point_cloud"] + 3 * 5)
+    c = b["point_cloud"]
+    assert (c[1:] >= c[:-1]).all() and c.max() < 2 * 3 * 5
+    sample, agent, frame = c // 15, (c // 5) % 3, c % 5
+    assert sample[:n1].eq(0).all() and sample[n1:].eq(1).all()
+    assert torch.equal(agent[n1:] * 5 + frame[n1:], s0["point_cloud"])
+    # Map: polylines concatenated, cell indices offset.
+    p1 = len(s1["map_polylines"])
+    i0 = b["map_cell_index"][1]
+    assert torch.equal(i0[i0 >= 0] - p1, s0["map_cell_index"][s0["map_cell_index"] >= 0])
+    assert torch.equal(b["map_cell_index"][0], s1["map_cell_index"])
+    assert b["map_polylines"].shape[0] == p1 + len(s0["map_polylines"])
+    assert b["map_cell_index"].shape == (2, 25, 44, 5)
+    # Rasters stacked; GT and vehicles padded with masks.
+    assert b["occupancy"].shape == (2, 7, 100, 176) and b["flow"].shape == (2, 6, 100, 176, 2)
     g = max(len(s0["gt_ids"]), len(s1["gt_ids"]))
-    assert b["gt_boxes"].shape == (2, g, 7) and b["gt_mask"].sum() == len(s0["gt_ids"]) + len(
-        s1["gt_ids"]
-    )
+    assert b["gt_boxes"].shape == (2, g, 7)
+    assert b["gt_mask"].sum() == len(s0["gt_ids"]) + len(s1["gt_ids"])
+    assert torch.equal(b["gt_boxes"][1][b["gt_mask"][1]], s0["gt_boxes"])
     assert b["veh_future"].shape[1:] == (b["veh_mask"].shape[1], 6, 3)
+    assert b["veh_is_ego"][:, 0].all() and b["veh_mask"][:, 0].all()
+    assert b["index"] == [s1["index"], s0["index"]]
     with pytest.raises(ValueError, match="samples"):
         collate([])
 
@@ -504,14 +566,18 @@ def test_pose_noise_semantics(scene_root):
     assert torch.equal(n["agent_to_ego"], n2["agent_to_ego"])  # seeded per sample index
     assert torch.equal(n["agent_to_ego"][0], s["agent_to_ego"][0])  # the ego is never perturbed
     assert not torch.allclose(n["agent_to_ego"][1:], s["agent_to_ego"][1:])
-    # One localisation error per message: the same rigid offset for every history frame.
+    # One localisation error per message, planar: the error is a rotation about z and a shift
+    # in x, y; the clouds (aligned with the agent's exact odometry) do not change.
     for a in (1, 2):
-        errs = [
-            n["agent_to_ego"][a, k].double() @ torch.linalg.inv(s["agent_to_ego"][a, k].double())
-            for k in range(5)
-        ]
-        for e in errs[1:]:
-            assert torch.allclose(e, errs[0], atol=1e-4)
+        e = n["agent_to_ego"][a].double() @ torch.linalg.inv(s["agent_to_ego"][a].double())
+        assert not torch.allclose(e, torch.eye(4, dtype=torch.float64), atol=1e-4)
+        torch.testing.assert_close(
+            e[2], torch.tensor([0, 0, 1, 0.0], dtype=e.dtype), atol=1e-5, rtol=0
+        )
+        np.testing.assert_allclose(
+            n["agent_pose"][a, 2] - s["agent_pose"][a, 2], math.atan2(e[1, 0], e[0, 0]), atol=1e-4
+        )
+    assert torch.equal(n["points"], s["points"]) and torch.equal(n["point_cloud"], s["point_cloud"])
     assert not torch.equal(noisy[1]["agent_to_ego"], n["agent_to_ego"])
     other_seed = V2XSampleDataset(
         scene_root, "train", SampleConfig(pos_noise_std=0.6, heading_noise_std=2.0, seed=1)
@@ -553,7 +619,7 @@ def test_delay_semantics(scene_root, delay_ms, steps, off_cav2, off_infra):
     # The shared pose is the one at the sent time: CAV 2 moves 7 m/s.
     ex = 8.0 * 2.5
     np.testing.assert_allclose(
-        s["agent_pose"][2, 0], [-10 + 7 * (2.5 - off_cav2) - ex, 3.5, 0.0], atol=1e-5
+        s["agent_pose"][2], [-10 + 7 * (2.5 - off_cav2) - ex, 3.5, 0.0], atol=1e-5
     )
 
 
@@ -674,8 +740,6 @@ def test_config_validation(scene_root):
         "max_agents": [0, -1, 1.5],
         "history": [0, 2.0],
         "future": [0],
-        "max_points": [0],
-        "max_voxels": [0],
         "map_polylines": [0],
         "map_waypoints": [1],
         "comm_range": [0.0, -5.0, math.inf],

@@ -362,7 +362,7 @@ def test_raw_frames_make_a_100ms_delay_pick_the_previous_raw_frame(tmp_path):
     cfg = replace(SMALL, duration_s=1.0, raw_frames=True, split=(1.0, 0.0, 0.0))
     generate_dataset(tmp_path, 1, seed=4, config=cfg, progress=False)
     scen = next(tmp_path.glob("train/*"))
-    sc = dict(history=2, future=1, comm_range=500.0, point_features=False)
+    sc = dict(history=2, future=1, comm_range=500.0)
     ds0 = V2XSampleDataset(tmp_path, "train", SampleConfig(**sc))
     ds1 = V2XSampleDataset(tmp_path, "train", SampleConfig(**sc, delay_ms=100.0))
     assert len(ds0) == len(ds1) == 1  # t = 5 (history t, t - 5; future t + 5)
@@ -376,7 +376,7 @@ def test_raw_frames_make_a_100ms_delay_pick_the_previous_raw_frame(tmp_path):
         assert s1["agent_time_offset"][ai, 0].item() == pytest.approx((t - sent) * 0.1)
         own = read_frame(scen / str(aid) / f"{sent:06d}.yaml").lidar_to_world
         np.testing.assert_allclose(
-            s1["agent_to_ego"][ai, 0].numpy(), np.linalg.inv(ego_T) @ own, atol=1e-4
+            s1["agent_to_ego"][ai].numpy(), np.linalg.inv(ego_T) @ own, atol=1e-4
         )
     assert s0["agent_time_offset"][:, 0].abs().max().item() == 0.0
 

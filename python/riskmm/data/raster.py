@@ -75,6 +75,54 @@ class BevGrid:
         )
 
 
+def _owners(boxes: np.ndarray, layer: np.ndarray, n_layers: int, grid: BevGrid) -> np.ndarray:
+    """Owner maps ``[n_layers, H, W]`` int64 for ``boxes [M, 5]`` drawn into ``layer [M]``: the
+    index (into ``boxes``) of the box owning each cell, ``-1`` where none; within a layer the box
+    listed last wins. All boxes at once: each box's candidate cells are the cells of its
+    axis-aligned hull, tested for "centre inside" (plus the cell holding its centre)."""
+    h, w = grid.shape
+    r = grid.resolution
+    owner = np.full(n_layers * h * w, -1, dtype=np.int64)
+    m = len(boxes)
+    if m == 0:
+        return owner.reshape(n_layers, h, w)
+    cx, cy, length, width, yaw = (boxes[:, i] for i in range(5))
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = 0.5 * length, 0.5 * width
+    ex = np.abs(c) * hl + np.abs(s) * hw  # half extents of the box's axis-aligned hull
+    ey = np.abs(s) * hl + np.abs(c) * hw
+    with np.errstate(invalid="ignore"):
+        j0 = np.clip(np.floor((cx - ex - grid.x_min) / r), 0, w).astype(np.int64)
+        j1 = np.clip(np.floor((cx + ex - grid.x_min) / r) + 1, 0, w).astype(np.int64)
+        i0 = np.clip(np.floor((cy - ey - grid.y_min) / r), 0, h).astype(np.int64)
+        i1 = np.clip(np.floor((cy + ey - grid.y_min) / r) + 1, 0, h).astype(np.int64)
+    nj, ni = np.maximum(j1 - j0, 0), np.maximum(i1 - i0, 0)
+    # One flat list of (box, candidate cell) pairs; a box's window is nj x ni cells.
+    counts = nj * ni
+    box = np.repeat(np.arange(m), counts)
+    local = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    col = j0[box] + local % np.maximum(nj[box], 1)
+    row = i0[box] + local // np.maximum(nj[box], 1)
+    xs, ys = grid.centres()
+    dx, dy = xs[col] - cx[box], ys[row] - cy[box]
+    lx = c[box] * dx + s[box] * dy
+    ly = -s[box] * dx + c[box] * dy
+    tol = 1e-9
+    inside = (np.abs(lx) <= hl[box] + tol) & (np.abs(ly) <= hw[box] + tol)
+    box, row, col = box[inside], row[inside], col[inside]
+    # The cell holding the centre is always the box's (a pedestrian smaller than a cell shows).
+    with np.errstate(invalid="ignore"):
+        jc = np.floor((cx - grid.x_min) / r)
+        ic = np.floor((cy - grid.y_min) / r)
+    on = (jc >= 0) & (jc < w) & (ic >= 0) & (ic < h)
+    box = np.concatenate([box, np.nonzero(on)[0]])
+    row = np.concatenate([row, ic[on].astype(np.int64)])
+    col = np.concatenate([col, jc[on].astype(np.int64)])
+    # The last-listed box wins: the largest index per cell.
+    np.maximum.at(owner, (layer[box] * h + row) * w + col, box)
+    return owner.reshape(n_layers, h, w)
+
+
 def rasterize_boxes(boxes: np.ndarray, grid: BevGrid) -> np.ndarray:
     """Owner map ``[H, W]`` int64: index of the box owning each cell, ``-1`` where none.
 
@@ -82,32 +130,7 @@ def rasterize_boxes(boxes: np.ndarray, grid: BevGrid) -> np.ndarray:
         boxes: ``[N, 5]`` (x, y, length, width, yaw) in the grid's frame (m, rad).
     """
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
-    h, w = grid.shape
-    r = grid.resolution
-    owner = np.full((h, w), -1, dtype=np.int64)
-    xs, ys = grid.centres()
-    for n, (cx, cy, length, width, yaw) in enumerate(b):
-        c, s = math.cos(yaw), math.sin(yaw)
-        hl, hw = 0.5 * length, 0.5 * width
-        ex = abs(c) * hl + abs(s) * hw  # half extent of the box's axis-aligned hull
-        ey = abs(s) * hl + abs(c) * hw
-        j0 = max(int(math.floor((cx - ex - grid.x_min) / r)), 0)
-        j1 = min(int(math.floor((cx + ex - grid.x_min) / r)) + 1, w)
-        i0 = max(int(math.floor((cy - ey - grid.y_min) / r)), 0)
-        i1 = min(int(math.floor((cy + ey - grid.y_min) / r)) + 1, h)
-        if j0 < j1 and i0 < i1:
-            dx = xs[None, j0:j1] - cx
-            dy = ys[i0:i1, None] - cy
-            lx = c * dx + s * dy
-            ly = -s * dx + c * dy
-            tol = 1e-9
-            inside = (np.abs(lx) <= hl + tol) & (np.abs(ly) <= hw + tol)
-            owner[i0:i1, j0:j1][inside] = n
-        jc = int(math.floor((cx - grid.x_min) / r))
-        ic = int(math.floor((cy - grid.y_min) / r))
-        if 0 <= jc < w and 0 <= ic < h:
-            owner[ic, jc] = n
-    return owner
+    return _owners(b, np.zeros(len(b), np.int64), 1, grid)[0]
 
 
 def occupancy_flow(
@@ -121,7 +144,7 @@ def occupancy_flow(
 
     Returns:
         ``occupancy`` in {0, 1}; ``flow[k]`` = (Δrow, Δcol) in cells from step k to k+1 (module
-        docstring).
+        docstring). Where boxes overlap at a step, the object listed last owns the cell.
     """
     b = np.asarray(boxes, dtype=np.float64)
     v = np.asarray(valid, dtype=bool)
@@ -131,27 +154,27 @@ def occupancy_flow(
         raise ValueError(f"valid: expected {b.shape[:2]}, got {v.shape}")
     n, t = v.shape
     h, w = grid.shape
-    occ = np.zeros((t, h, w), dtype=np.float32)
+    # Present (object, step) pairs in step-major order, objects ascending within a step, so the
+    # owner's index order within a step is the objects' order.
+    step, obj = np.nonzero(v.T)
+    owner = _owners(b[obj, step], step, t, grid)  # [T, H, W] into the (step, obj) pairs
+    occ = (owner >= 0).astype(np.float32)
     flow = np.zeros((max(t - 1, 0), h, w, 2), dtype=np.float32)
+    if t < 2:
+        return occ, flow
+    k, rows, cols = np.nonzero(owner[:-1] >= 0)
+    o = obj[owner[k, rows, cols]]
+    moving = v[o, k + 1]
+    k, rows, cols, o = k[moving], rows[moving], cols[moving], o[moving]
     xs, ys = grid.centres()
-    for k in range(t):
-        ids = np.nonzero(v[:, k])[0]
-        owner_local = rasterize_boxes(b[ids, k], grid)
-        occ[k] = owner_local >= 0
-        if k == t - 1 or not len(ids):
-            continue
-        rows, cols = np.nonzero(owner_local >= 0)
-        obj = ids[owner_local[rows, cols]]
-        moving = v[obj, k + 1]
-        rows, cols, obj = rows[moving], cols[moving], obj[moving]
-        c0, c1 = b[obj, k, :2], b[obj, k + 1, :2]
-        dpsi = b[obj, k + 1, 4] - b[obj, k, 4]
-        px, py = xs[cols] - c0[:, 0], ys[rows] - c0[:, 1]
-        cd, sd = np.cos(dpsi), np.sin(dpsi)
-        nx = c1[:, 0] + cd * px - sd * py
-        ny = c1[:, 1] + sd * px + cd * py
-        flow[k, rows, cols, 0] = (ny - ys[rows]) / grid.resolution
-        flow[k, rows, cols, 1] = (nx - xs[cols]) / grid.resolution
+    c0, c1 = b[o, k, :2], b[o, k + 1, :2]
+    dpsi = b[o, k + 1, 4] - b[o, k, 4]
+    px, py = xs[cols] - c0[:, 0], ys[rows] - c0[:, 1]
+    cd, sd = np.cos(dpsi), np.sin(dpsi)
+    nx = c1[:, 0] + cd * px - sd * py
+    ny = c1[:, 1] + sd * px + cd * py
+    flow[k, rows, cols, 0] = (ny - ys[rows]) / grid.resolution
+    flow[k, rows, cols, 1] = (nx - xs[cols]) / grid.resolution
     return occ, flow
 
 

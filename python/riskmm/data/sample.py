@@ -1,53 +1,70 @@
 """The training-sample builder: one ``torch.utils.data.Dataset`` over (scenario, ego CAV, key frame)
-and its ``collate`` (DESIGN §2, §5, §6; issue 5 part 3).
+and its ``collate`` (DESIGN §2, §5, §6; issues 5 and 8).
 
 A sample is everything the model needs at one key frame t of one ego CAV, in the ego LiDAR frame at
-t (x forward, y left, z up; metres, radians, seconds):
+t (x forward, y left, z up; metres, radians, seconds). Shapes below are per sample; ``A`` agents,
+``T_h = history`` frames per agent, ``F = future`` steps, ``N`` points, ``G`` GT objects, ``V``
+planner vehicles, ``S`` map segments; ``[H, W]`` the BEV target grid, ``[H_m, W_m]`` the map grid.
 
-Agents (ego first, then the others within ``comm_range`` of the ego by ascending id; A agents,
-``T_h = history`` frames each, frame k at ``s_a − 5k`` raw steps, k = 0 the agent's latest):
+Agents (ego at index 0, then the others within ``comm_range`` of the ego by ascending id; agent a's
+history frame k is its frame at ``s_a − 5k`` raw steps, k = 0 its latest, ``s_a`` the time of the
+message it sent, see Delay):
     ``agent_ids [A]`` int64, ``agent_is_cav [A]`` bool, ``agent_hist_valid [A, T_h]`` bool,
-    ``agent_to_ego [A, T_h, 4, 4]`` float32 (agent LiDAR at frame k → ego at t, with noise),
-    ``agent_pose [A, T_h, 3]`` (x, y, yaw of that frame in the ego frame),
-    ``agent_time_offset [A, T_h]`` float32 (age in s: ``(t − ts_k)·0.1``, delay included).
-Pillars of the ``A·T_h`` history clouds (cloud ``c = a·T_h + k``), each cloud transformed into its
-agent's frame at ``s_a`` (the agent aligns its own history with its own odometry, so temporal
-fusion sees aligned frames and ``agent_to_ego[:, 0]`` warps the fused feature to the ego):
-    ``pillar_features [M, P, 10]`` (``riskmm.ops.pillar_point_features``; or ``pillar_voxels
-    [M, P, 4]`` with ``point_features=False``), ``pillar_coords [M, 4]`` int32 (cloud, z, y, x),
-    ``pillar_num_points [M]`` int32.
-Map (``riskmm.data.raster``): ``map_polylines [S, N_w, 8]``, ``map_polyline_mask [S, N_w]``,
-    ``map_cell_index [H_m, W_m, N_m]`` int64 (``-1`` none).
+    ``agent_time_offset [A, T_h]`` float32 (age in s: ``(t − ts_k)·0.1``, delay included),
+    ``agent_to_ego [A, 4, 4]`` float32: agent a's LiDAR frame at its latest time ``s_a`` → the ego
+    LiDAR frame at t, with the pose noise (the ego's is the identity). It is the only transform a
+    model needs: every cloud is already in its agent's latest frame, so the fused feature of agent
+    a is warped to the ego with ``agent_to_ego[a]``.
+    ``agent_pose [A, 3]`` float32: (x, y, yaw) of that frame in the ego frame (the planar part of
+    ``agent_to_ego``, for position embeddings and range checks).
+LiDAR (every history cloud of every agent, concatenated):
+    ``points [N, 4]`` float32 (x, y, z, intensity), each cloud in its agent's LiDAR frame at its
+    latest time ``s_a`` (the agent aligns its own history with its own odometry, so temporal fusion
+    sees aligned frames); ``point_cloud [N]`` int64, the cloud of each point, ``c = a·T_h + k``,
+    non-decreasing. Only points inside the voxel grid of ``pc_range`` (``voxel_size``; with a
+    margin of 0.1 % of a voxel, so every point the voxeliser keeps is here) and finite are kept;
+    the model voxelises them (``riskmm.ops.voxelize_dynamic``). A missing history frame is an
+    empty cloud (``agent_hist_valid`` False).
 Targets (GT at a time ts = the union, by track id, of the annotations at ts of the sample's agents
 — the ego and the other agents above, i.e. in range and not dropped by the delay; an agent's labels
 are taken at ts, not at its delayed frame; the ego's own box removed; the ego's labels win a tie):
-    ``gt_boxes [G, 7]`` (x, y, z, l, w, h, yaw) at t with centres in the evaluation range,
-    ``gt_classes [G]`` (index into ``CLASS_NAMES``), ``gt_ids [G]``, ``gt_future [G, 6, 2]`` and
-    ``gt_future_yaw [G, 6]`` at t + 5k (k = 1..6, ego frame at t), ``gt_future_valid [G, 6]``;
-    ``occupancy [7, H, W]`` and ``flow [6, H, W, 2]`` (``raster.occupancy_flow``: flow in cells,
-    (Δrow, Δcol)) over every object of ``occupancy_classes`` present at any step.
-Planner (the ego at index 0, then every GT vehicle / truck in the evaluation range), V vehicles:
-    ``veh_pose [V, 3]`` (x, y, yaw at t, ego frame), ``veh_size [V, 2]`` (length, width),
+    ``gt_boxes [G, 7]`` float32 (x, y, z, l, w, h, yaw) at t with centres in the evaluation range,
+    ``gt_classes [G]`` int64 (index into ``CLASS_NAMES``), ``gt_ids [G]`` int64 (track ids),
+    ``gt_future [G, F, 2]`` and ``gt_future_yaw [G, F]`` float32 at t + 5k (k = 1..F, ego frame
+    at t), ``gt_future_valid [G, F]`` bool;
+    ``occupancy [F+1, H, W]`` float32 in {0, 1} and ``flow [F, H, W, 2]`` float32
+    (``raster.occupancy_flow``: flow in cells, (Δrow, Δcol)) over every object of
+    ``occupancy_classes`` present at any step.
+Planner (the ego at index 0, then every GT vehicle / truck of ``gt_ids``, in that order):
+    ``veh_ids [V]`` int64 (the ego's is its agent id), ``veh_is_ego [V]`` bool,
+    ``veh_pose [V, 3]`` float32 (x, y, yaw at t, ego frame), ``veh_size [V, 2]`` (length, width),
     ``veh_speed [V]`` (m/s along its heading at t, from the nearest earlier raw frame, else the
-    nearest later one within one key step; ``veh_speed_valid``), ``veh_future [V, 6, 3]`` (x, y,
-    yaw in the vehicle's own frame at t: x forward along its heading), ``veh_future_valid [V, 6]``,
-    ``veh_ids [V]`` (the ego's is its agent id), ``veh_is_ego [V]``.
-Meta: ``index``, ``scenario``, ``split``, ``ego_id``, ``timestamp``.
+    nearest later one within one key step; ``veh_speed_valid [V]`` bool), ``veh_future [V, F, 3]``
+    (x, y, yaw in the vehicle's own frame at t: x forward along its heading),
+    ``veh_future_valid [V, F]`` bool.
+Map (``riskmm.data.raster``): ``map_polylines [S, N_w, 8]`` float32 (ego frame),
+    ``map_polyline_mask [S, N_w]`` bool, ``map_cell_index [H_m, W_m, N_m]`` int64 into
+    ``map_polylines`` (``-1`` none).
+Meta: ``index``, ``scenario``, ``split``, ``ego_id``, ``timestamp`` (plain Python values).
 
 Noise (paper's robustness study, as OpenCOOD's pose noise): every non-ego agent's shared pose
 ``[x, y, z, roll, yaw, pitch]`` gets ``x, y += N(0, σ_pos)`` (m) and ``yaw += N(0, σ_yaw)`` (deg) at
-its latest frame; its history poses keep their true offsets from it (one localisation error per
-message). Draws come from ``numpy.random.default_rng([seed, index])``: the same sample always gets
-the same noise, whichever worker builds it.
+its latest frame (one localisation error per message; its history clouds are aligned with its own,
+exact odometry). Draws come from ``numpy.random.default_rng([seed, index])``: the same sample always
+gets the same noise, whichever worker builds it.
 
 Delay: a non-ego agent's message is the one it sent ``delay_ms`` ago: ``d = floor(delay_ms / 100 +
 0.5)`` raw 10 Hz steps, and its latest frame is ``s_a`` = its latest timestamp ``≤ t − d`` (so on
 data stored only at 2 Hz any delay of 50 .. 500 ms selects the previous key frame, i.e. rounds up to
 what was really sent), provided ``s_a > t − d − 5``; otherwise the agent is left out. Its history,
-poses and range check all use ``s_a``; the ego always uses t.
+pose and range check all use ``s_a``; the ego always uses t.
 
-Workers: samples are identical for any ``num_workers``, forked or spawned (the Rust ops rebuild
-their thread pool in a forked child). :func:`make_loader` uses persistent workers.
+Building a sample is a short sequence of stages, each returning a small dataclass (see
+``V2XSampleDataset.__getitem__``): agents (delay, range, noisy poses) → LiDAR → ground truth →
+occupancy / flow → planner → map. Everything is numpy; no Rust op runs in the builder.
+
+Workers: samples are identical for any ``num_workers``, forked or spawned. :func:`make_loader` uses
+persistent workers. Vector maps are cached per process (``load_scene_map``).
 
 ``skip_bad``: the frame YAMLs a sample needs from the agents (key frames, delayed frames and their
 history, the ego's speed neighbour) are read when the dataset is built (bad ones raise, or are
@@ -62,14 +79,22 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Mapping, Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from riskmm.data.raster import BevGrid, map_cell_features, map_segments, occupancy_flow
+from riskmm.data.raster import (
+    BevGrid,
+    MapSegments,
+    map_cell_features,
+    map_segments,
+    occupancy_flow,
+)
 from riskmm.data.transforms import (
     boxes_to_frame,
     invert,
@@ -91,20 +116,7 @@ from riskmm.data.v2xpnp import (
     read_points,
     warn_skipped,
 )
-from riskmm.data.vector_map import DataError, VectorMap, iter_polylines, load_vector_map
-
-
-def _pillars(clouds: list[torch.Tensor], cfg: SampleConfig):
-    """Voxelises the clouds (cloud index in ``coords[:, 0]``) and computes the point features."""
-    from riskmm.ops import pillar_point_features, voxelize_batch
-
-    kw = dict(voxel_size=cfg.voxel_size, pc_range=cfg.pc_range)
-    vox, coords, npts = voxelize_batch(
-        clouds, max_points=cfg.max_points, max_voxels=cfg.max_voxels, **kw
-    )
-    if not cfg.point_features:
-        return vox, coords, npts
-    return pillar_point_features(vox, npts, coords, **kw), coords, npts
+from riskmm.data.vector_map import DataError, iter_polylines, load_vector_map
 
 
 @dataclass
@@ -123,16 +135,11 @@ class SampleConfig:
     bev_resolution: float = 0.8  # occupancy / flow cells, m
     occupancy_classes: tuple[str, ...] = CLASS_NAMES
     planner_classes: tuple[str, ...] = ("vehicle", "truck")
-    # Pillars (each agent's own frame). z spans roof-mounted (~2 m) and pole-mounted (4.5 - 6+ m)
+    # The model's pillar grid (each agent's own frame; the model voxelises with these, the sample
+    # keeps the points inside it). z spans roof-mounted (~2 m) and pole-mounted (4.5 - 6+ m)
     # LiDARs, so the ground and objects stay in range for both.
     voxel_size: tuple[float, float, float] = (0.4, 0.4, 12.0)
     pc_range: tuple[float, ...] = (-70.4, -40.0, -8.0, 70.4, 40.0, 4.0)
-    max_points: int = 32
-    max_voxels: int = 32000
-    # True: ``pillar_features [M, P, 10]`` (PointPillars channels); False: the raw
-    # ``pillar_voxels [M, P, 4]`` instead (2.5x less to move; the model then calls
-    # ``riskmm.ops.pillar_point_features`` itself, e.g. on the GPU).
-    point_features: bool = True
     # Map per cell: a coarser grid than the targets by default (2 × 0.8 m) to keep the nearest-
     # polyline search and the tensors small; the model maps feature cell (i, j) to map cell
     # (i·res_f/res_m, j·res_f/res_m).
@@ -166,7 +173,7 @@ class SampleConfig:
                 what = f"{n} finite numbers > 0" if n is not None else "a finite number > 0"
                 raise ValueError(f"{name}: must be {what}, got {v!r}")
 
-        for name in ("history", "future", "max_points", "max_voxels", "map_polylines"):
+        for name in ("history", "future", "map_polylines"):
             whole(name, 1)
         whole("map_waypoints", 2)
         if self.max_agents is not None:
@@ -224,6 +231,49 @@ def _noisy_pose(frame: Frame, rng: np.random.Generator, cfg: SampleConfig) -> np
         pose[1] += cfg.pos_noise_std * n[1]
         pose[4] += cfg.heading_noise_std * n[2]
     return x_to_world(pose)
+
+
+def _sent_timestamp(frames: Mapping[int, Frame], t: int, delay_steps: int) -> int | None:
+    """The latest frame of an agent's message at t (module docstring, Delay): its latest timestamp
+    ``s ≤ t − d`` with ``s > t − d − 5``, or None (the agent is left out)."""
+    latest = t - delay_steps
+    return next((s for s in range(latest, latest - KEY_FRAME_STEP, -1) if s in frames), None)
+
+
+# Raw-step offsets searched for a vehicle's speed at t, in order: the nearest earlier raw frame
+# first, then the nearest later one, within one key step.
+_SPEED_OFFSETS = (*range(-1, -KEY_FRAME_STEP - 1, -1), *range(1, KEY_FRAME_STEP + 1))
+
+
+def _speed_neighbour(t: int, present: Callable[[int], bool]) -> int | None:
+    """The first offset of ``_SPEED_OFFSETS`` whose timestamp ``t + dt`` is ``present``."""
+    return next((dt for dt in _SPEED_OFFSETS if present(t + dt)), None)
+
+
+# Per process: vector maps turned into segments, keyed by file identity and the segment settings.
+_MAP_CACHE: OrderedDict[tuple, MapSegments] = OrderedDict()
+_MAP_CACHE_SIZE = 64
+
+
+def load_scene_map(path: str | os.PathLike, n_waypoints: int, spacing: float) -> MapSegments:
+    """A scenario's vector map as world-frame segments (``raster.map_segments``), cached per
+    process by (real path, size, mtime, settings): scenarios sharing a map file, datasets of
+    several splits and every sample of a scene load and cut it once (forked workers inherit what
+    the parent loaded). Raises :class:`DataError` for a bad file (not cached)."""
+    p = Path(os.fspath(path)).resolve()
+    try:
+        st = p.stat()
+        key: tuple = (os.fspath(p), st.st_size, st.st_mtime_ns, n_waypoints, float(spacing))
+    except OSError:
+        key = (os.fspath(p), None, None, n_waypoints, float(spacing))
+    if key in _MAP_CACHE:
+        _MAP_CACHE.move_to_end(key)
+        return _MAP_CACHE[key]
+    segs = map_segments(iter_polylines(load_vector_map(path)), n_waypoints, spacing)
+    _MAP_CACHE[key] = segs
+    if len(_MAP_CACHE) > _MAP_CACHE_SIZE:
+        _MAP_CACHE.popitem(last=False)
+    return segs
 
 
 class _AgentFrames(Mapping):
@@ -337,30 +387,37 @@ class V2XSampleDataset(Dataset):
                 UserWarning,
                 stacklevel=2,
             )
-        self._maps: dict[int, tuple] = {}  # per process: scene -> (VectorMap, segments)
+        self._maps: dict[int, MapSegments] = {}  # scene -> its segments (this process)
+        # The voxel grid the points are cropped to (module docstring, LiDAR).
+        pc = np.asarray(cfg.pc_range, np.float64)
+        vs = np.asarray(cfg.voxel_size, np.float64)
+        cells = np.round((pc[3:] - pc[:3]) / vs)
+        self._grid_lo = pc[:3] - 1e-3 * vs
+        self._grid_hi = pc[:3] + cells * vs + 1e-3 * vs
 
     def _preload(self, frames: dict[int, _AgentFrames], ego: int, t: int, bad: list[str]) -> None:
         """Parses the frames sample (ego, t) reads from the agents' files (bad ones are dropped
-        now, so the delayed-frame choice below is the one ``__getitem__`` makes)."""
+        now, so the delayed-frame choice in ``_agents`` is the one made here)."""
         step, d = KEY_FRAME_STEP, self.cfg.delay_steps
+
+        def loaded(af: _AgentFrames) -> Callable[[int], bool]:
+            def present(ts: int) -> bool:
+                af.load(ts, bad)  # a bad file is dropped here, so ``in`` turns False
+                return ts in af
+
+            return present
+
         for aid, af in frames.items():
             if aid == ego:
-                for dt in [*range(-1, -step - 1, -1), *range(1, step + 1)]:  # speed neighbour
-                    if t + dt in af:
-                        af.load(t + dt, bad)
-                        if t + dt in af:
-                            break
+                _speed_neighbour(t, loaded(af))
                 continue
-            while True:
-                cands = [s for s in af if t - d - step < s <= t - d]
-                if not cands:
-                    break
-                s = max(cands)
-                af.load(s, bad)
-                if s in af:
-                    for k in range(1, self.cfg.history):
-                        af.load(s - step * k, bad)
-                    break
+            # A candidate that turns out bad is dropped, and the next earlier one is tried.
+            s = _sent_timestamp(af, t, d)
+            while s is not None and not loaded(af)(s):
+                s = _sent_timestamp(af, t, d)
+            if s is not None:
+                for k in range(1, self.cfg.history):
+                    af.load(s - step * k, bad)
 
     def _usable(self, ego_frames: dict[int, Frame], t: int) -> bool:
         step = KEY_FRAME_STEP
@@ -404,21 +461,22 @@ class V2XSampleDataset(Dataset):
             u.update(own.objects)
         return u
 
-    def _map(self, si: int):
+    def _map(self, si: int) -> MapSegments:
+        """The scene's map segments (world frame): from the process-wide cache; a bad map raises,
+        or with ``skip_bad`` is replaced by an empty map with one warning per dataset."""
         if si not in self._maps:
             sc = self.scenes[si].scenario
-            if sc.map_path is None:
-                vmap = VectorMap()
-            else:
+            segs = None
+            if sc.map_path is not None:
                 try:
-                    vmap = load_vector_map(sc.map_path)
+                    segs = load_scene_map(sc.map_path, self.cfg.map_waypoints, self.cfg.map_spacing)
                 except DataError as e:
                     if not self.cfg.skip_bad:
                         raise
                     warnings.warn(f"skipped bad map (empty map used): {e}", stacklevel=3)
-                    vmap = VectorMap()
-            segs = map_segments(iter_polylines(vmap), self.cfg.map_waypoints, self.cfg.map_spacing)
-            self._maps[si] = (vmap, segs)
+            if segs is None:
+                segs = map_segments((), self.cfg.map_waypoints, self.cfg.map_spacing)
+            self._maps[si] = segs
         return self._maps[si]
 
     def _points(self, path) -> np.ndarray | None:
@@ -430,211 +488,197 @@ class V2XSampleDataset(Dataset):
             warnings.warn(f"skipped bad LiDAR frame: {e}", stacklevel=3)
             return None
 
-    # -- the sample ----------------------------------------------------------------------------
+    # -- the sample: one stage per concern, top to bottom -------------------------------------
 
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self.index):
             raise IndexError(f"index: {index} out of range for {len(self.index)} samples")
-        cfg = self.cfg
         si, ego, t = self.index[index]
         scene = self.scenes[si]
-        frames = scene.frames
-        rng = np.random.default_rng([cfg.seed, index])
-        step = KEY_FRAME_STEP
-        ego_T = frames[ego][t].lidar_to_world
-        w2e = invert(ego_T)
-
-        # Agents: the message each one sent (delay), in range of the ego.
-        sent: dict[int, int] = {ego: t}
-        d = cfg.delay_steps
-        for aid in sorted(frames):
-            if aid == ego:
-                continue
-            cands = [s for s in frames[aid] if t - d - step < s <= t - d]
-            if cands:
-                sent[aid] = max(cands)
-        pos = {a: frames[a][s].lidar_to_world[:3, 3] for a, s in sent.items()}
-        dist = {a: float(np.hypot(*(pos[a][:2] - pos[ego][:2]))) for a in pos}
-        others = sorted(a for a in pos if a != ego and dist[a] <= cfg.comm_range)
-        if cfg.max_agents is not None:
-            others = sorted(sorted(others, key=lambda a: (dist[a], a))[: cfg.max_agents - 1])
-        agents = [ego, *others]
-
-        th = cfg.history
-        n_a = len(agents)
-        hist_valid = np.zeros((n_a, th), bool)
-        a2e = np.tile(np.eye(4), (n_a, th, 1, 1))
-        age = np.zeros((n_a, th))
-        clouds: list[torch.Tensor] = []
-        for ai, aid in enumerate(agents):
-            s = sent[aid]
-            cur = frames[aid][s]
-            shared = cur.lidar_to_world if aid == ego else _noisy_pose(cur, rng, cfg)
-            cur_inv = invert(cur.lidar_to_world)
-            for k in range(th):
-                ts = s - step * k
-                f = frames[aid].get(ts)
-                age[ai, k] = (t - ts) * RAW_DT
-                pts = None
-                if f is not None:
-                    hist_to_cur = cur_inv @ f.lidar_to_world  # agent's own odometry
-                    a2e[ai, k] = w2e @ shared @ hist_to_cur
-                    pts = self._points(scene.scenario.agents[aid].lidar_paths[ts])
-                    if pts is not None:
-                        # The latest frame (and a standing infrastructure unit) needs no move.
-                        if np.abs(hist_to_cur - _EYE4).max() > 1e-9:
-                            pts = transform_points(hist_to_cur, pts).astype(np.float32, copy=False)
-                        hist_valid[ai, k] = True
-                clouds.append(torch.from_numpy(pts if pts is not None else np.zeros((0, 4), "f4")))
-        feats, coords, npts = _pillars(clouds, cfg)
-        agent_pose = np.stack(
-            [np.stack([_planar(a2e[i, k]) for k in range(th)]) for i in range(n_a)]
-        )
-
-        # Ground truth: objects by track at t .. t + 5·future, the ego's own box removed.
-        gt_cache: dict[int, dict[int, Object]] = {}
-
-        def objects_at(ts: int) -> dict[int, Object]:
-            if ts not in gt_cache:
-                gt_cache[ts] = self._gt_at(scene, ego, ts, agents)
-            return gt_cache[ts]
-
-        steps = [t + step * k for k in range(cfg.future + 1)]
-        gts = [objects_at(ts) for ts in steps]
-        ego_tid, ego_obj = self._ego_track(gts[0], ego_T)
-        ego_size = (ego_obj.length, ego_obj.width) if ego_obj is not None else tuple(cfg.ego_size)
-        x0, y0, x1, y1 = cfg.eval_range
-
-        def ego_boxes(objs: list[Object]) -> np.ndarray:
-            if not objs:
-                return np.zeros((0, 7))
-            return boxes_to_frame(np.stack([o.box() for o in objs]), ego_T)
-
-        now = {tid: o for tid, o in gts[0].items() if tid != ego_tid}
-        tids = sorted(now)
-        boxes_now = ego_boxes([now[i] for i in tids])
-        inside = (
-            (boxes_now[:, 0] >= x0)
-            & (boxes_now[:, 0] <= x1)
-            & (boxes_now[:, 1] >= y0)
-            & (boxes_now[:, 1] <= y1)
-        )
-        g_ids = [tid for tid, ok in zip(tids, inside, strict=True) if ok]
-        gt_boxes = boxes_now[inside]
-        g = len(g_ids)
-        fut = np.zeros((g, cfg.future, 2))
-        fut_yaw = np.zeros((g, cfg.future))
-        fut_valid = np.zeros((g, cfg.future), bool)
-        for k in range(1, cfg.future + 1):
-            present = [(j, gts[k][tid]) for j, tid in enumerate(g_ids) if tid in gts[k]]
-            if present:
-                b = ego_boxes([o for _, o in present])
-                js = [j for j, _ in present]
-                fut[js, k - 1] = b[:, :2]
-                fut_yaw[js, k - 1] = b[:, 6]
-                fut_valid[js, k - 1] = True
-
-        # Occupancy / flow over every tracked object of the occupancy classes at any step.
-        occ_ids = sorted(
-            {
-                tid
-                for gt in gts
-                for tid, o in gt.items()
-                if tid != ego_tid and o.category in cfg.occupancy_classes
-            }
-        )
-        tr = np.zeros((len(occ_ids), len(steps), 5))
-        tr_valid = np.zeros((len(occ_ids), len(steps)), bool)
-        for k, gt in enumerate(gts):
-            present = [(j, gt[tid]) for j, tid in enumerate(occ_ids) if tid in gt]
-            if present:
-                b = ego_boxes([o for _, o in present])
-                js = [j for j, _ in present]
-                tr[js, k] = b[:, [0, 1, 3, 4, 6]]
-                tr_valid[js, k] = True
-        occupancy, flow = occupancy_flow(tr, tr_valid, cfg.bev_grid())
-
-        # Planner: the ego, then every GT vehicle in range; own-frame futures and speed.
-        veh_ids = [ego] + [tid for tid in g_ids if now[tid].category in cfg.planner_classes]
-        v_n = len(veh_ids)
-        veh_pose = np.zeros((v_n, 3))
-        veh_size = np.zeros((v_n, 2))
-        veh_fut = np.zeros((v_n, cfg.future, 3))
-        veh_fut_valid = np.zeros((v_n, cfg.future), bool)
-        veh_speed = np.zeros(v_n)
-        veh_speed_valid = np.zeros(v_n, bool)
-
-        def world_pose_ego(ts: int) -> np.ndarray | None:
-            f = frames[ego].get(ts)
-            return None if f is None else _planar(f.lidar_to_world)
-
-        def world_pose_obj(tid: int, ts: int) -> np.ndarray | None:
-            o = objects_at(ts).get(tid)
-            return None if o is None else np.array([o.x, o.y, o.yaw])
-
-        for vi, vid in enumerate(veh_ids):
-            getp = world_pose_ego if vi == 0 else (lambda ts, vid=vid: world_pose_obj(vid, ts))
-            p0 = getp(t)
-            veh_pose[vi] = to_local_xy_yaw(p0, _planar(ego_T))
-            veh_size[vi] = ego_size if vi == 0 else (now[vid].length, now[vid].width)
-            for k in range(1, cfg.future + 1):
-                pk = getp(t + step * k)
-                if pk is not None:
-                    veh_fut[vi, k - 1] = to_local_xy_yaw(pk, p0)
-                    veh_fut_valid[vi, k - 1] = True
-            for dt_steps in [*range(-1, -step - 1, -1), *range(1, step + 1)]:
-                pk = getp(t + dt_steps)
-                if pk is not None:
-                    disp = (p0[:2] - pk[:2]) if dt_steps < 0 else (pk[:2] - p0[:2])
-                    heading = np.array([math.cos(p0[2]), math.sin(p0[2])])
-                    veh_speed[vi] = float(disp @ heading) / (abs(dt_steps) * RAW_DT)
-                    veh_speed_valid[vi] = True
-                    break
-
-        # Map per cell.
-        _, segs = self._map(si)
-        polylines, poly_mask, cell_index = map_cell_features(
-            segs, w2e, cfg.map_grid(), cfg.map_polylines, cfg.map_max_distance
-        )
-
-        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-        i64 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.int64)  # noqa: E731
-        b = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.bool)  # noqa: E731
-        return {
+        rng = np.random.default_rng([self.cfg.seed, index])  # the pose noise of this sample
+        agents = self._agents(scene, ego, t, rng)
+        lidar = self._lidar(scene, agents, t)
+        gt = self._ground_truth(scene, agents, t)
+        rasters = self._occupancy_flow(agents, gt)
+        planner = self._planner(scene, agents, gt, t)
+        map_cells = self._map_cells(si, agents)
+        meta = {
             "index": index,
             "scenario": scene.scenario.name,
             "split": scene.scenario.split,
             "ego_id": ego,
             "timestamp": t,
-            "agent_ids": i64(agents),
-            "agent_is_cav": b([a > 0 for a in agents]),
-            "agent_hist_valid": b(hist_valid),
-            "agent_to_ego": f32(a2e),
-            "agent_pose": f32(agent_pose),
-            "agent_time_offset": f32(age),
-            ("pillar_features" if cfg.point_features else "pillar_voxels"): feats,
-            "pillar_coords": coords,
-            "pillar_num_points": npts,
-            "map_polylines": torch.from_numpy(polylines),
-            "map_polyline_mask": torch.from_numpy(poly_mask),
-            "map_cell_index": torch.from_numpy(cell_index),
-            "gt_boxes": f32(gt_boxes.reshape(-1, 7)),
-            "gt_classes": i64([CLASS_NAMES.index(now[i].category) for i in g_ids]),
-            "gt_ids": i64(g_ids),
-            "gt_future": f32(fut),
-            "gt_future_yaw": f32(fut_yaw),
-            "gt_future_valid": b(fut_valid),
-            "occupancy": torch.from_numpy(occupancy),
-            "flow": torch.from_numpy(flow),
-            "veh_ids": i64(veh_ids),
-            "veh_is_ego": b([i == 0 for i in range(v_n)]),
-            "veh_pose": f32(veh_pose),
-            "veh_size": f32(veh_size),
-            "veh_speed": f32(veh_speed),
-            "veh_speed_valid": b(veh_speed_valid),
-            "veh_future": f32(veh_fut),
-            "veh_future_valid": b(veh_fut_valid),
         }
+        return _as_tensors(meta, agents, lidar, gt, rasters, planner, map_cells)
+
+    def _agents(self, scene: _Scene, ego: int, t: int, rng: np.random.Generator) -> _Agents:
+        """Stage 1: the message each agent sent (delay), those in range of the ego (nearest
+        ``max_agents``), and each one's shared (noisy) pose in the ego frame."""
+        cfg, frames = self.cfg, scene.frames
+        sent = {ego: t}
+        for aid in sorted(frames):
+            if aid != ego:
+                s = _sent_timestamp(frames[aid], t, cfg.delay_steps)
+                if s is not None:
+                    sent[aid] = s
+        pos = {a: frames[a][s].lidar_to_world[:2, 3] for a, s in sent.items()}
+        dist = {a: float(np.hypot(*(pos[a] - pos[ego]))) for a in pos}
+        others = sorted(a for a in pos if a != ego and dist[a] <= cfg.comm_range)
+        if cfg.max_agents is not None:
+            others = sorted(sorted(others, key=lambda a: (dist[a], a))[: cfg.max_agents - 1])
+        ids = [ego, *others]
+        ego_to_world = frames[ego][t].lidar_to_world
+        w2e = invert(ego_to_world)
+        # One noise draw per non-ego agent, in agent order (the ego's pose is exact).
+        to_ego = np.stack(
+            [_EYE4 if a == ego else w2e @ _noisy_pose(frames[a][sent[a]], rng, cfg) for a in ids]
+        )
+        return _Agents(ids, [sent[a] for a in ids], to_ego, ego_to_world)
+
+    def _lidar(self, scene: _Scene, agents: _Agents, t: int) -> _Lidar:
+        """Stage 2: every history cloud, moved into its agent's latest frame with the agent's own
+        odometry, cropped to the voxel grid, concatenated with its cloud index ``a·T_h + k``."""
+        th, step = self.cfg.history, KEY_FRAME_STEP
+        n_a = len(agents.ids)
+        hist_valid = np.zeros((n_a, th), bool)
+        age = np.zeros((n_a, th))
+        clouds, cloud_ids = [], []
+        for ai, (aid, s) in enumerate(zip(agents.ids, agents.sent, strict=True)):
+            af = scene.frames[aid]
+            latest_inv = invert(af[s].lidar_to_world)
+            for k in range(th):
+                ts = s - step * k
+                age[ai, k] = (t - ts) * RAW_DT
+                f = af.get(ts)
+                pts = (
+                    None if f is None else self._points(scene.scenario.agents[aid].lidar_paths[ts])
+                )
+                if pts is None:
+                    continue
+                hist_to_latest = latest_inv @ f.lidar_to_world
+                # The latest frame (and a standing infrastructure unit) needs no move.
+                if np.abs(hist_to_latest - _EYE4).max() > 1e-9:
+                    pts = transform_points(hist_to_latest, pts)
+                clouds.append(self._crop(pts))
+                cloud_ids.append(ai * th + k)
+                hist_valid[ai, k] = True
+        points = np.concatenate(clouds) if clouds else np.zeros((0, 4), np.float32)
+        sizes = [len(c) for c in clouds]
+        point_cloud = np.repeat(np.asarray(cloud_ids, np.int64), sizes)
+        return _Lidar(points.astype(np.float32, copy=False), point_cloud, hist_valid, age)
+
+    def _crop(self, pts: np.ndarray) -> np.ndarray:
+        """The finite points inside the voxel grid (module docstring, LiDAR)."""
+        lo, hi = self._grid_lo, self._grid_hi
+        keep = np.isfinite(pts[:, 3])
+        for i in range(3):
+            keep &= (pts[:, i] >= lo[i]) & (pts[:, i] <= hi[i])  # NaN compares False
+        return pts if keep.all() else np.compress(keep, pts, axis=0)  # (faster than pts[keep])
+
+    def _ground_truth(self, scene: _Scene, agents: _Agents, t: int) -> _GroundTruth:
+        """Stage 3: the GT union at t .. t + 5F, the ego's own box found and removed, the objects
+        at t inside the evaluation range with their futures (ego frame at t)."""
+        cfg, ego = self.cfg, agents.ids[0]
+        times = [t + KEY_FRAME_STEP * k for k in range(cfg.future + 1)]
+        steps = [self._gt_at(scene, ego, ts, agents.ids) for ts in times]
+        ego_track, ego_obj = self._ego_track(steps[0], agents.ego_to_world)
+        ego_size = (ego_obj.length, ego_obj.width) if ego_obj is not None else tuple(cfg.ego_size)
+        tids = sorted(tid for tid in steps[0] if tid != ego_track)
+        now, _ = _track_boxes(steps[:1], tids, agents.ego_to_world)
+        x0, y0, x1, y1 = cfg.eval_range
+        bx, by = now[:, 0, 0], now[:, 0, 1]
+        inside = (bx >= x0) & (bx <= x1) & (by >= y0) & (by <= y1)
+        ids = [tid for tid, ok in zip(tids, inside, strict=True) if ok]
+        fut, fut_valid = _track_boxes(steps[1:], ids, agents.ego_to_world)
+        return _GroundTruth(
+            times=times,
+            steps=steps,
+            ego_track=ego_track,
+            ego_size=ego_size,
+            ids=ids,
+            boxes=now[inside, 0],
+            classes=[CLASS_NAMES.index(steps[0][i].category) for i in ids],
+            future=fut[..., :2],
+            future_yaw=fut[..., 6],
+            future_valid=fut_valid,
+        )
+
+    def _occupancy_flow(self, agents: _Agents, gt: _GroundTruth) -> _Rasters:
+        """Stage 4: occupancy and flow over every object of ``occupancy_classes`` at any step (the
+        ego excluded)."""
+        classes = self.cfg.occupancy_classes
+        ids = sorted(
+            {
+                tid
+                for objs in gt.steps
+                for tid, o in objs.items()
+                if tid != gt.ego_track and o.category in classes
+            }
+        )
+        boxes, valid = _track_boxes(gt.steps, ids, agents.ego_to_world)
+        occupancy, flow = occupancy_flow(boxes[..., [0, 1, 3, 4, 6]], valid, self.cfg.bev_grid())
+        return _Rasters(occupancy, flow)
+
+    def _planner(self, scene: _Scene, agents: _Agents, gt: _GroundTruth, t: int) -> _Planner:
+        """Stage 5: the ego and every GT vehicle / truck; pose at t (ego frame), size, speed from
+        the nearest raw frame (``_speed_neighbour``), future in its own frame at t."""
+        cfg, ego = self.cfg, agents.ids[0]
+        ego_frames = scene.frames[ego]
+        now = gt.steps[0]
+        ids = [ego] + [tid for tid in gt.ids if now[tid].category in cfg.planner_classes]
+        objects = dict(zip(gt.times, gt.steps, strict=True))  # GT by timestamp, more on demand
+
+        def world_pose(vi: int, ts: int) -> np.ndarray | None:  # planar (x, y, yaw), world
+            if vi == 0:
+                f = ego_frames.get(ts)
+                return None if f is None else _planar(f.lidar_to_world)
+            if ts not in objects:
+                objects[ts] = self._gt_at(scene, ego, ts, agents.ids)
+            o = objects[ts].get(ids[vi])
+            return None if o is None else np.array([o.x, o.y, o.yaw])
+
+        n_v, n_f = len(ids), cfg.future
+        poses = np.zeros((n_v, n_f + 1, 3))
+        valid = np.zeros((n_v, n_f + 1), bool)
+        speed = np.zeros(n_v)
+        speed_valid = np.zeros(n_v, bool)
+        for vi in range(n_v):
+            for k, ts in enumerate(gt.times):
+                p = world_pose(vi, ts)
+                if p is not None:
+                    poses[vi, k], valid[vi, k] = p, True
+            dt = _speed_neighbour(t, lambda ts, vi=vi: world_pose(vi, ts) is not None)
+            if dt is not None:
+                p0, pk = poses[vi, 0], world_pose(vi, t + dt)
+                disp = (p0[:2] - pk[:2]) if dt < 0 else (pk[:2] - p0[:2])
+                heading = np.array([math.cos(p0[2]), math.sin(p0[2])])
+                speed[vi] = float(disp @ heading) / (abs(dt) * RAW_DT)
+                speed_valid[vi] = True
+        future = to_local_xy_yaw(poses[:, 1:], poses[:, :1]) * valid[:, 1:, None]
+        size = np.array(
+            [gt.ego_size] + [(now[i].length, now[i].width) for i in ids[1:]], np.float64
+        ).reshape(n_v, 2)
+        return _Planner(
+            ids=ids,
+            pose=to_local_xy_yaw(poses[:, 0], _planar(agents.ego_to_world)),
+            size=size,
+            speed=speed,
+            speed_valid=speed_valid,
+            future=future,
+            future_valid=valid[:, 1:],
+        )
+
+    def _map_cells(self, si: int, agents: _Agents) -> _MapCells:
+        """Stage 6: the map segments near the ego, in its frame, and the nearest ones per cell."""
+        cfg = self.cfg
+        polylines, mask, cell_index = map_cell_features(
+            self._map(si),
+            invert(agents.ego_to_world),
+            cfg.map_grid(),
+            cfg.map_polylines,
+            cfg.map_max_distance,
+        )
+        return _MapCells(polylines, mask, cell_index)
 
     def _ego_track(self, gt: dict[int, Object], ego_T: np.ndarray):
         """The annotation of the ego itself: nearest to the ego LiDAR (xy) within the radius."""
@@ -649,20 +693,157 @@ class V2XSampleDataset(Dataset):
 
 
 # ---------------------------------------------------------------------------------------------
+# The stages' results
+
+
+@dataclass
+class _Agents:
+    """Stage 1. ``ids [A]`` (ego first), ``sent [A]`` the latest timestamp of each agent's
+    message, ``to_ego [A, 4, 4]`` float64 (latest frame → ego at t, noisy; the ego's identity),
+    ``ego_to_world [4, 4]`` the exact ego LiDAR pose at t."""
+
+    ids: list[int]
+    sent: list[int]
+    to_ego: np.ndarray
+    ego_to_world: np.ndarray
+
+
+@dataclass
+class _Lidar:
+    """Stage 2. ``points [N, 4]`` float32, ``point_cloud [N]`` int64, ``hist_valid [A, T_h]``,
+    ``time_offset [A, T_h]`` (s)."""
+
+    points: np.ndarray
+    point_cloud: np.ndarray
+    hist_valid: np.ndarray
+    time_offset: np.ndarray
+
+
+@dataclass
+class _GroundTruth:
+    """Stage 3. ``steps[k]``: the GT union (world frame, by track id) at ``times[k] = t + 5k``,
+    k = 0..F, the ego's own annotation (``ego_track``) included; the G objects at t in the
+    evaluation range: ``ids``, ``boxes [G, 7]``, ``classes``, ``future [G, F, 2]``,
+    ``future_yaw [G, F]``, ``future_valid [G, F]`` (ego frame at t)."""
+
+    times: list[int]
+    steps: list[dict[int, Object]]
+    ego_track: int | None
+    ego_size: tuple[float, float]
+    ids: list[int]
+    boxes: np.ndarray
+    classes: list[int]
+    future: np.ndarray
+    future_yaw: np.ndarray
+    future_valid: np.ndarray
+
+
+@dataclass
+class _Rasters:
+    """Stage 4. ``occupancy [F+1, H, W]``, ``flow [F, H, W, 2]`` float32."""
+
+    occupancy: np.ndarray
+    flow: np.ndarray
+
+
+@dataclass
+class _Planner:
+    """Stage 5 (V vehicles, ego first): ``pose [V, 3]`` (ego frame), ``size [V, 2]``, ``speed
+    [V]``, ``speed_valid [V]``, ``future [V, F, 3]`` (own frame at t), ``future_valid [V, F]``."""
+
+    ids: list[int]
+    pose: np.ndarray
+    size: np.ndarray
+    speed: np.ndarray
+    speed_valid: np.ndarray
+    future: np.ndarray
+    future_valid: np.ndarray
+
+
+@dataclass
+class _MapCells:
+    """Stage 6. ``polylines [S, N_w, 8]``, ``mask [S, N_w]``, ``cell_index [H_m, W_m, N_m]``."""
+
+    polylines: np.ndarray
+    mask: np.ndarray
+    cell_index: np.ndarray
+
+
+def _track_boxes(
+    steps: Sequence[Mapping[int, Object]], tids: Sequence[int], frame_to_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes ``[n, K, 7]`` (zeros where absent) and presence ``[n, K]`` of the tracks ``tids``
+    over the K steps, in the frame (one ``boxes_to_frame`` for all)."""
+    n, k_steps = len(tids), len(steps)
+    rows, js, ks = [], [], []
+    for k, objs in enumerate(steps):
+        for j, tid in enumerate(tids):
+            o = objs.get(tid)
+            if o is not None:
+                rows.append((o.x, o.y, o.z, o.length, o.width, o.height, o.yaw))
+                js.append(j)
+                ks.append(k)
+    boxes = np.zeros((n, k_steps, 7))
+    valid = np.zeros((n, k_steps), bool)
+    if rows:
+        boxes[js, ks] = boxes_to_frame(np.array(rows, np.float64), frame_to_world)
+        valid[js, ks] = True
+    return boxes, valid
+
+
+def _as_tensors(meta, agents, lidar, gt, rasters, planner, map_cells) -> dict:
+    """The sample dict (module docstring) from the stages' results."""
+    f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    i64 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.int64)  # noqa: E731
+    b = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.bool)  # noqa: E731
+    to_ego = agents.to_ego
+    pose = np.stack([to_ego[:, 0, 3], to_ego[:, 1, 3], yaw_of(to_ego)], -1)
+    return {
+        **meta,
+        "agent_ids": i64(agents.ids),
+        "agent_is_cav": b([a > 0 for a in agents.ids]),
+        "agent_hist_valid": b(lidar.hist_valid),
+        "agent_time_offset": f32(lidar.time_offset),
+        "agent_to_ego": f32(to_ego),
+        "agent_pose": f32(pose),
+        "points": torch.from_numpy(lidar.points),
+        "point_cloud": torch.from_numpy(lidar.point_cloud),
+        "gt_boxes": f32(gt.boxes.reshape(-1, 7)),
+        "gt_classes": i64(gt.classes),
+        "gt_ids": i64(gt.ids),
+        "gt_future": f32(gt.future),
+        "gt_future_yaw": f32(gt.future_yaw),
+        "gt_future_valid": b(gt.future_valid),
+        "occupancy": torch.from_numpy(rasters.occupancy),
+        "flow": torch.from_numpy(rasters.flow),
+        "veh_ids": i64(planner.ids),
+        "veh_is_ego": b([i == 0 for i in range(len(planner.ids))]),
+        "veh_pose": f32(planner.pose),
+        "veh_size": f32(planner.size),
+        "veh_speed": f32(planner.speed),
+        "veh_speed_valid": b(planner.speed_valid),
+        "veh_future": f32(planner.future),
+        "veh_future_valid": b(planner.future_valid),
+        "map_polylines": torch.from_numpy(map_cells.polylines),
+        "map_polyline_mask": torch.from_numpy(map_cells.mask),
+        "map_cell_index": torch.from_numpy(map_cells.cell_index),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
 # Collate
 
-_META = ("index", "scenario", "split", "ego_id", "timestamp")
-_PER_AGENT = (
+META_KEYS = ("index", "scenario", "split", "ego_id", "timestamp")
+AGENT_KEYS = (
     "agent_ids",
     "agent_is_cav",
     "agent_hist_valid",
+    "agent_time_offset",
     "agent_to_ego",
     "agent_pose",
-    "agent_time_offset",
 )
-_STACK = ("occupancy", "flow")
-_PAD_GT = ("gt_boxes", "gt_classes", "gt_ids", "gt_future", "gt_future_yaw", "gt_future_valid")
-_PAD_VEH = (
+GT_KEYS = ("gt_boxes", "gt_classes", "gt_ids", "gt_future", "gt_future_yaw", "gt_future_valid")
+VEH_KEYS = (
     "veh_ids",
     "veh_is_ego",
     "veh_pose",
@@ -672,11 +853,17 @@ _PAD_VEH = (
     "veh_future",
     "veh_future_valid",
 )
+RASTER_KEYS = ("occupancy", "flow")
 
 
-def _pad(tensors: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    n = max((t.shape[0] for t in tensors), default=0)
-    out = tensors[0].new_zeros((len(tensors), n, *tensors[0].shape[1:]))
+def _pad(tensors: list[torch.Tensor], fill: torch.Tensor | None = None):
+    """``[B, n_max, ...]`` (zeros, or ``fill`` in padded rows) and the mask ``[B, n_max]``."""
+    n = max(t.shape[0] for t in tensors)
+    first = tensors[0]
+    if fill is None:
+        out = first.new_zeros((len(tensors), n, *first.shape[1:]))
+    else:
+        out = fill.to(first.dtype).expand(len(tensors), n, *first.shape[1:]).clone()
     mask = torch.zeros((len(tensors), n), dtype=torch.bool)
     for i, t in enumerate(tensors):
         out[i, : t.shape[0]] = t
@@ -685,51 +872,49 @@ def _pad(tensors: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def collate(samples: list[dict]) -> dict:
-    """Batches samples (B of them).
+    """Batches B samples. One convention per kind of axis:
 
-    * meta fields → lists; ``occupancy [B, 7, H, W]``, ``flow [B, 6, H, W, 2]``, ``map_cell_index
-      [B, H_m, W_m, N_m]`` are stacked (map indices offset into the concatenated polylines);
-    * per-agent fields are concatenated over the batch (``[ΣA, ...]``) with ``agent_sample [ΣA]``
-      and ``record_len [B]`` (agents per sample, ego first in each);
-    * pillars are concatenated; ``pillar_coords[:, 0]`` becomes the global cloud index
-      ``(Σ_{b'<b} A_b'·T_h) + a·T_h + k``;
-    * map polylines are concatenated (``map_polylines [ΣS, N_w, 8]``);
-    * GT and planner fields are padded to the batch maximum with ``gt_mask [B, G]`` and
-      ``veh_mask [B, V]``.
+    * agents ``[A_b, ...]`` → padded ``[B, A, ...]`` (A = the largest A_b) with ``agent_mask
+      [B, A]`` bool; the ego is at index 0 of every row. Padded rows are zeros, except
+      ``agent_to_ego`` (the identity), so any batched transform stays valid.
+    * GT objects ``[G_b, ...]`` → padded ``[B, G, ...]`` with ``gt_mask [B, G]`` (zeros).
+    * planner vehicles ``[V_b, ...]`` → padded ``[B, V, ...]`` with ``veh_mask [B, V]`` (zeros;
+      the ego at index 0).
+    * points ``[N_b, 4]`` → concatenated ``points [ΣN, 4]``; ``point_cloud [ΣN]`` becomes the
+      batch cloud index ``(b·A + a)·T_h + k`` with the padded A, so the batch has ``B·A·T_h``
+      clouds (those of padded agents empty), cloud c belongs to sample ``c // (A·T_h)``, agent
+      ``(c // T_h) % A``, history frame ``c % T_h``, and ``point_cloud`` stays non-decreasing.
+    * dense rasters ``occupancy [B, F+1, H, W]``, ``flow [B, F, H, W, 2]`` → stacked.
+    * map segments ``[S_b, ...]`` → concatenated ``map_polylines [ΣS, N_w, 8]``,
+      ``map_polyline_mask [ΣS, N_w]``; ``map_cell_index [B, H_m, W_m, N_m]`` stacked with each
+      sample's indices offset into the concatenation (``-1`` stays -1).
+    * meta (``index``, ``scenario``, ``split``, ``ego_id``, ``timestamp``) → lists.
     """
     if not samples:
         raise ValueError("samples: empty batch")
-    out: dict = {k: [s[k] for s in samples] for k in _META}
-    for k in _PER_AGENT:
-        out[k] = torch.cat([s[k] for s in samples])
-    rec = [s["agent_ids"].shape[0] for s in samples]
-    out["record_len"] = torch.tensor(rec, dtype=torch.int64)
-    out["agent_sample"] = torch.repeat_interleave(torch.arange(len(samples)), out["record_len"])
-    th = samples[0]["agent_hist_valid"].shape[1]
-    coords, offset = [], 0
-    for s, a in zip(samples, rec, strict=True):
-        c = s["pillar_coords"].clone()
-        c[:, 0] += offset
-        coords.append(c)
-        offset += a * th
-    out["pillar_coords"] = torch.cat(coords)
-    key = "pillar_features" if "pillar_features" in samples[0] else "pillar_voxels"
-    out[key] = torch.cat([s[key] for s in samples])
-    out["pillar_num_points"] = torch.cat([s["pillar_num_points"] for s in samples])
-    for k in _STACK:
+    out: dict = {k: [s[k] for s in samples] for k in META_KEYS}
+    for keys, mask_name in (
+        (AGENT_KEYS, "agent_mask"),
+        (GT_KEYS, "gt_mask"),
+        (VEH_KEYS, "veh_mask"),
+    ):
+        for k in keys:
+            fill = torch.eye(4) if k == "agent_to_ego" else None
+            out[k], mask = _pad([s[k] for s in samples], fill)
+        out[mask_name] = mask
+    n_a, th = out["agent_hist_valid"].shape[1:]
+    out["points"] = torch.cat([s["points"] for s in samples])
+    out["point_cloud"] = torch.cat([s["point_cloud"] + b * n_a * th for b, s in enumerate(samples)])
+    for k in RASTER_KEYS:
         out[k] = torch.stack([s[k] for s in samples])
-    cells, off = [], 0
+    cells, offset = [], 0
     for s in samples:
         ci = s["map_cell_index"]
-        cells.append(torch.where(ci >= 0, ci + off, ci))
-        off += s["map_polylines"].shape[0]
-    out["map_cell_index"] = torch.stack(cells)
+        cells.append(torch.where(ci >= 0, ci + offset, ci))
+        offset += s["map_polylines"].shape[0]
     out["map_polylines"] = torch.cat([s["map_polylines"] for s in samples])
     out["map_polyline_mask"] = torch.cat([s["map_polyline_mask"] for s in samples])
-    for keys, mask_name in ((_PAD_GT, "gt_mask"), (_PAD_VEH, "veh_mask")):
-        for k in keys:
-            out[k], mask = _pad([s[k] for s in samples])
-        out[mask_name] = mask
+    out["map_cell_index"] = torch.stack(cells)
     return out
 
 
@@ -742,9 +927,8 @@ def make_loader(
     seed: int = 0,
     **kwargs,
 ) -> DataLoader:
-    """A DataLoader with :func:`collate` and persistent workers (forked by default; the Rust ops
-    rebuild their thread pool in a forked child). Shuffling draws from a generator seeded with
-    ``seed``. Other arguments go to DataLoader."""
+    """A DataLoader with :func:`collate` and persistent workers (forked by default). Shuffling
+    draws from a generator seeded with ``seed``. Other arguments go to DataLoader."""
     if num_workers > 0:
         kwargs.setdefault("persistent_workers", True)
     gen = torch.Generator().manual_seed(seed) if shuffle else None
@@ -759,4 +943,4 @@ def make_loader(
     )
 
 
-__all__ = ["SampleConfig", "V2XSampleDataset", "collate", "make_loader"]
+__all__ = ["SampleConfig", "V2XSampleDataset", "collate", "load_scene_map", "make_loader"]

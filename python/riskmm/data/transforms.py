@@ -64,7 +64,12 @@ def transform_points(t: np.ndarray, points: np.ndarray) -> np.ndarray:
     t = np.asarray(t)
     pts = np.asarray(points)
     out = pts.copy()
-    out[..., :3] = pts[..., :3] @ t[:3, :3].T.astype(pts.dtype) + t[:3, 3].astype(pts.dtype)
+    # Column by column in the points' dtype: for float32 clouds this is several times faster
+    # than a matmul on the strided [..., :3] view (and uses no BLAS threads in a worker).
+    r, o = t[:3, :3].astype(pts.dtype), t[:3, 3].astype(pts.dtype)
+    x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
+    for i in range(3):
+        out[..., i] = r[i, 0] * x + r[i, 1] * y + r[i, 2] * z + o[i]
     return out
 
 
