@@ -5,6 +5,7 @@ of the original map package."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import pickle
@@ -36,9 +37,14 @@ from riskmm.data import (
     write_points,
     x_to_world,
 )
+from riskmm.data import Crosswalk as DCrosswalk
 from riskmm.data import Lane as DLane
+from riskmm.data import RoadLine as DRoadLine
 from riskmm.data.transforms import boxes_to_frame, invert, relative, transform_points, yaw_of
-from riskmm.data.vector_map import ORIGINAL_MODULE
+from riskmm.data.vector_map import ORIGINAL_MODULE, iter_polylines
+from riskmm.data.vector_map import DynamicState as DDynamicState
+from riskmm.data.vector_map import TrafficSignalLaneState as DLaneState
+from riskmm.data.vector_map import WalkButton as DWalkButton
 
 FRAME_YAML = """\
 ego_speed: 3.2
@@ -309,19 +315,85 @@ def test_bad_yaml_names_the_file(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Vector maps
 
+# A hand-written copy of V2XPnP's public opencood/data_utils/datasets/map/map_types.py (the
+# classes and fields exactly), compiled into a stand-in module registered under its real name.
+MAP_TYPES_SOURCE = """
+import dataclasses
+from enum import IntEnum
+from typing import List, Union
+
+@dataclasses.dataclass
+class MapPoint:
+    x: float
+    y: float
+    z: float
+
+@dataclasses.dataclass
+class TrafficSignalLaneState:
+    lane: int
+    state: str
+
+@dataclasses.dataclass
+class DynamicState:
+    timestamp_seconds: float
+    lane_states: List[TrafficSignalLaneState]
+
+class LaneType(IntEnum):
+    Unknown = 0
+    Driving = 1
+    Sidewalk = 2
+    Shoulder = 3
+    ParkingLane = 4
+
+@dataclasses.dataclass
+class WalkButton:
+    position: MapPoint
+    id: int
+
+@dataclasses.dataclass
+class Lane:
+    road_id: int
+    lane_id: int
+    type: LaneType
+    polyline: List[MapPoint]
+    entry_lanes: List[str]
+    exit_lanes: List[str]
+    boundary: List[MapPoint]
+
+@dataclasses.dataclass
+class Crosswalk:
+    polygon: List[MapPoint]
+    id: int
+
+@dataclasses.dataclass
+class RoadLine:
+    id: int
+    type: str
+    polyline: List[MapPoint]
+
+@dataclasses.dataclass
+class Map:
+    map_features: List[Union[Lane, Crosswalk, RoadLine, WalkButton]]
+    dynamic_states: List[DynamicState] = None
+
+# not in the original module: a kind the reader does not know, to test that it is skipped
+@dataclasses.dataclass
+class StopSign:
+    id: int
+    position: MapPoint
+"""
+
 
 @contextlib.contextmanager
 def original_package():
-    """Registers a stand-in of the original map module (plain classes, as in the V2XPnP code)."""
+    """Registers the copy of the original map module (and its parent packages) in sys.modules."""
     names = ["opencood", "opencood.data_utils", "opencood.data_utils.datasets"]
     names += ["opencood.data_utils.datasets.map", ORIGINAL_MODULE]
     saved = {n: sys.modules.get(n) for n in names}
     mods = {n: types.ModuleType(n) for n in names}
-    for cname in ("MapPoint", "Lane", "Crosswalk", "RoadLine", "StopSign"):
-        cls = type(cname, (), {"__module__": ORIGINAL_MODULE})
-        setattr(mods[ORIGINAL_MODULE], cname, cls)
     sys.modules.update(mods)
     try:
+        exec(compile(MAP_TYPES_SOURCE, "map_types.py", "exec"), mods[ORIGINAL_MODULE].__dict__)
         yield mods[ORIGINAL_MODULE]
     finally:
         for n, m in saved.items():
@@ -331,80 +403,155 @@ def original_package():
                 sys.modules[n] = m
 
 
-def _obj(cls, **attrs):
-    o = cls()
-    o.__dict__.update(attrs)
-    return o
-
-
-def _original_map_features(mt):
-    pt = lambda x, y, z: _obj(mt.MapPoint, x=x, y=y, z=z)  # noqa: E731
-    lane = _obj(
-        mt.Lane,
-        id=4,
-        type=1,
-        polyline=[pt(0.0, 0.0, 0.5), pt(10.0, 0.0, 0.5), pt(20.0, 1.0, 0.5)],
-        boundary=[pt(0.0, 1.75, 0.0), pt(20.0, 2.75, 0.0)],
-        entry_lanes=[2],
-        exit_lanes=[5, 6],
+def _original_map(mt):
+    """A map as V2XPnP's data would hold it: two lanes naming each other and a lane outside the
+    map, a sidewalk lane, a crosswalk, a road line, a walk button, a traffic-light state."""
+    pts = lambda *xyz: [mt.MapPoint(float(x), float(y), float(z)) for x, y, z in xyz]  # noqa: E731
+    lane = mt.Lane(
+        road_id=12,
+        lane_id=-1,
+        type=mt.LaneType.Driving,
+        polyline=pts((0, 0, 0.5), (10, 0, 0.5), (20, 1, 0.5)),
+        entry_lanes=["7_-1", "junction 3"],  # not in this map / not a road_lane name
+        exit_lanes=["13_1"],
+        boundary=pts((0, 1.75, 0), (20, 2.75, 0)),
     )
-    lane2 = _obj(mt.Lane, id=5, type=1, polyline=np.array([[20.0, 1.0], [30.0, 1.0]]))
-    cw = _obj(mt.Crosswalk, id=9, polygon=[pt(1, 1, 0), pt(2, 1, 0), pt(2, 3, 0), pt(1, 3, 0)])
-    rl = _obj(mt.RoadLine, id=11, type=2, polyline=[pt(0, -2, 0), pt(9, -2, 0)])
-    stop = _obj(mt.StopSign, id=12, position=pt(3, 3, 0))
-    return [lane, lane2, cw, rl, stop]
+    lane2 = mt.Lane(13, 1, mt.LaneType.Driving, pts((20, 1, 0), (30, 1, 0)), ["12_-1"], [], [])
+    walk = mt.Lane(13, 3, mt.LaneType.Sidewalk, pts((20, 5, 0), (30, 5, 0)), [], [], pts(
+        (20, 6, 0), (30, 6, 0)))  # fmt: skip
+    cw = mt.Crosswalk(pts((1, 1, 0), (2, 1, 0), (2, 3, 0), (1, 3, 0)), 9)
+    rl = mt.RoadLine(11, "SolidSolid", pts((0, -2, 0), (9, -2, 0)))
+    button = mt.WalkButton(mt.MapPoint(3.0, 3.0, 1.0), 14)
+    states = [mt.DynamicState(0.5, [mt.TrafficSignalLaneState(12, "LANE_STATE_GO")])]
+    return mt.Map([lane, lane2, walk, cw, rl, button], states)
+
+
+def _expected_vector_map():
+    return VectorMap(
+        lanes=[
+            DLane(12, -1, np.array([[0, 0, 0.5], [10, 0, 0.5], [20, 1, 0.5]]), 1,
+                  ["7_-1", "junction 3"], ["13_1"], np.array([[0, 1.75, 0], [20, 2.75, 0]])),
+            DLane(13, 1, np.array([[20.0, 1, 0], [30, 1, 0]]), 1, ["12_-1"], []),
+            DLane(13, 3, np.array([[20.0, 5, 0], [30, 5, 0]]), 2, [], [],
+                  np.array([[20.0, 6, 0], [30, 6, 0]])),
+        ],
+        crosswalks=[DCrosswalk(9, np.array([[1.0, 1, 0], [2, 1, 0], [2, 3, 0], [1, 3, 0]]))],
+        road_lines=[DRoadLine(11, np.array([[0.0, -2, 0], [9, -2, 0]]), "SolidSolid")],
+        walk_buttons=[DWalkButton(14, np.array([3.0, 3.0, 1.0]))],
+        dynamic_states=[DDynamicState(0.5, [DLaneState(12, "LANE_STATE_GO")])],
+    )  # fmt: skip
+
+
+def assert_same_vector_map(a: VectorMap, b: VectorMap):
+    def same(x, y):
+        if isinstance(x, np.ndarray):
+            assert isinstance(y, np.ndarray) and x.shape == y.shape and x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+        elif isinstance(x, list):
+            assert isinstance(y, list) and len(x) == len(y)
+            for u, v in zip(x, y, strict=True):
+                same(u, v)
+        elif dataclasses.is_dataclass(x):
+            assert type(x) is type(y)
+            for f in dataclasses.fields(x):
+                same(getattr(x, f.name), getattr(y, f.name))
+        else:
+            assert type(x) is type(y) and x == y, (x, y)
+
+    same(a, b)
+
+
+def assert_same_original(x, y):
+    """Equal and of the same types all the way down (dataclass == alone would let 1 == 1.0)."""
+    assert type(x) is type(y), (type(x), type(y))
+    if dataclasses.is_dataclass(x):
+        for f in dataclasses.fields(x):
+            assert_same_original(getattr(x, f.name), getattr(y, f.name))
+    elif isinstance(x, list):
+        assert len(x) == len(y)
+        for u, v in zip(x, y, strict=True):
+            assert_same_original(u, v)
+    else:
+        assert x == y, (x, y)
 
 
 @pytest.mark.parametrize("protocol", [0, 2, 4, 5])
-def test_load_map_pickled_by_original_package(tmp_path, protocol):
+def test_load_map_pickled_by_the_original_dataclasses(tmp_path, protocol):
     with original_package() as mt:
-        data = pickle.dumps(_original_map_features(mt), protocol=protocol)
+        data = pickle.dumps(_original_map(mt), protocol=protocol)
     assert ORIGINAL_MODULE not in sys.modules  # the loader must not need it
     p = tmp_path / "map.pkl"
     p.write_bytes(data)
     vm = load_vector_map(p)
-    assert [lane.id for lane in vm.lanes] == [4, 5]
-    np.testing.assert_array_equal(vm.lanes[0].polyline, [[0, 0, 0.5], [10, 0, 0.5], [20, 1, 0.5]])
-    np.testing.assert_array_equal(vm.lanes[0].boundary, [[0, 1.75, 0], [20, 2.75, 0]])
-    assert vm.lanes[0].type == 1
-    assert (vm.lanes[0].entry_lanes, vm.lanes[0].exit_lanes) == ([2], [5, 6])
-    np.testing.assert_array_equal(vm.lanes[1].polyline, [[20, 1, 0], [30, 1, 0]])  # 2-D -> z = 0
-    assert vm.lanes[1].boundary.shape == (0, 3)
-    assert vm.crosswalks[0].id == 9
-    np.testing.assert_array_equal(vm.crosswalks[0].polygon[:, :2], [[1, 1], [2, 1], [2, 3], [1, 3]])
-    assert (vm.road_lines[0].id, vm.road_lines[0].type) == (11, 2)
-    assert vm.skipped == 1  # the stop sign
+    assert_same_vector_map(vm, _expected_vector_map())
+    assert vm.skipped == 0 and vm.duplicate_keys == 0
+    # Lanes by (road_id, lane_id); entry / exit names resolved where they name a lane of the map.
+    assert vm.lane(13, 1) is vm.lanes[1] and vm.lane(13, 2) is None
+    assert vm.resolve("13_1") is vm.lanes[1] and vm.resolve("12_-1") is vm.lanes[0]
+    assert vm.resolve("7_-1") is None and vm.resolve("junction 3") is None  # kept opaque
+    assert vm.successors(vm.lanes[0]) == [vm.lanes[1]]
+    assert vm.predecessors(vm.lanes[0]) == [] and vm.predecessors(vm.lanes[1]) == [vm.lanes[0]]
+    # The map's polylines as V2XPnP uses them: centre lines, boundaries of driving lanes only.
+    kinds = [cls for _, cls in iter_polylines(vm)]
+    assert kinds == [0, 1, 0, 0, 2, 3]
 
 
-def test_load_map_dict_top_level(tmp_path):
+def test_original_map_top_level_variants(tmp_path):
+    """A bare feature list or a dict of lists (no Map) reads the same; unknown kinds are
+    skipped and counted."""
     with original_package() as mt:
-        feats = _original_map_features(mt)
-        data = pickle.dumps({"lane": feats[:2], "crosswalk": [feats[2]], "meta": "x"})
-    p = tmp_path / "m.pkl"
-    p.write_bytes(data)
-    vm = load_vector_map(p)
-    assert (len(vm.lanes), len(vm.crosswalks), len(vm.road_lines)) == (2, 1, 0)
+        m = _original_map(mt)
+        stop = mt.StopSign(3, mt.MapPoint(0.0, 0.0, 0.0))
+        cases = {
+            "list.pkl": pickle.dumps([*m.map_features, stop]),
+            "dict.pkl": pickle.dumps({"lanes": m.map_features[:3], "other": m.map_features[3:]}),
+        }
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        vm = load_vector_map(tmp_path / name)
+        want = _expected_vector_map()
+        want.dynamic_states, want.skipped = None, int(name == "list.pkl")  # the stop sign
+        assert_same_vector_map(vm, want)
 
 
-def test_save_map_writes_original_class_paths(tmp_path):
-    vm = VectorMap(
-        lanes=[DLane(3, np.array([[0.0, 0, 0], [1, 2, 3]]), 1, [1], [2], np.zeros((0, 3)))],
-    )
+def test_save_map_is_the_original_format_both_ways(tmp_path):
+    """save_vector_map writes what the original dataclasses pickle: a plain pickle.load with them
+    gives the same Map (types included), the bytes equal pickle.dumps of that Map, and the reader
+    gives back the VectorMap it was written from."""
+    vm = _expected_vector_map()
     p = tmp_path / "map.pkl"
     save_vector_map(vm, p)
     data = p.read_bytes()
     strings = {arg for op, arg, _ in pickletools.genops(data) if isinstance(arg, str)}
-    assert ORIGINAL_MODULE in strings and "Lane" in strings and "MapPoint" in strings
-    assert not any("riskmm" in s for s in strings)
-    with original_package() as mt:  # the original package reads it as its own objects
-        feats = pickle.loads(data)
-        assert type(feats[0]) is mt.Lane
-        assert [(q.x, q.y, q.z) for q in feats[0].polyline] == [(0, 0, 0), (1, 2, 3)]
-        assert feats[0].exit_lanes == [2]
-    back = load_vector_map(p)
-    np.testing.assert_array_equal(back.lanes[0].polyline, vm.lanes[0].polyline)
+    assert ORIGINAL_MODULE in strings and not any("riskmm" in s for s in strings)
+    with original_package() as mt:
+        loaded = pickle.loads(data)
+        want = _original_map(mt)
+        assert type(loaded) is mt.Map and loaded == want
+        assert_same_original(loaded, want)
+        assert loaded.map_features[0].type is mt.LaneType.Driving
+        assert data == pickle.dumps(want, protocol=4)  # byte for byte
+    assert_same_vector_map(load_vector_map(p), vm)
     save_vector_map(vm, tmp_path / "again.pkl")
     assert (tmp_path / "again.pkl").read_bytes() == data  # deterministic
+    # A map without traffic lights writes Map(..., dynamic_states=None), the dataclass default.
+    bare = VectorMap(lanes=vm.lanes[:1])
+    save_vector_map(bare, tmp_path / "bare.pkl")
+    with original_package() as mt:
+        m = pickle.loads((tmp_path / "bare.pkl").read_bytes())
+        assert m.dynamic_states is None and len(m.map_features) == 1
+    assert load_vector_map(tmp_path / "bare.pkl").dynamic_states is None
+
+
+def test_save_map_checks_its_input(tmp_path):
+    with pytest.raises(TypeError, match="vmap"):
+        save_vector_map([], tmp_path / "x.pkl")
+    bad = VectorMap(lanes=[DLane(1, -1, np.zeros((2, 2)))])
+    with pytest.raises(ValueError, match="lane 1_-1 polyline"):
+        save_vector_map(bad, tmp_path / "x.pkl")
+    with pytest.raises(ValueError, match="type"):
+        save_vector_map(VectorMap(lanes=[DLane(1, -1, np.zeros((2, 3)), 7)]), tmp_path / "x.pkl")
+    assert not (tmp_path / "x.pkl").exists()
 
 
 class _Evil:
@@ -433,11 +580,45 @@ def test_bad_map_names_the_file(tmp_path):
     with pytest.raises(DataError, match="trunc.pkl"):
         load_vector_map(bad)
     with original_package() as mt:
-        data = pickle.dumps([_obj(mt.Lane, id=1, polyline=[["a", "b"]])])
-    q = tmp_path / "text.pkl"
-    q.write_bytes(data)
-    with pytest.raises(DataError, match="text.pkl"):
-        load_vector_map(q)
+        text = pickle.dumps([mt.Lane(1, 1, 1, [["a", "b"]], [], [], [])])
+        float_id = pickle.dumps([mt.Lane(1.5, 1, 1, [], [], [], [])])
+    for name, data, msg in [
+        ("text.pkl", text, "not numeric"),
+        ("float_id.pkl", float_id, "road_id"),
+    ]:
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(DataError, match=f"{name}.*{msg}"):
+            load_vector_map(tmp_path / name)
+
+
+def test_lane_without_keys_is_refused(tmp_path):
+    """The format before issue 8 (``Lane(id, ...)``, int links) is not V2XPnP's: a clear error."""
+
+    class Lane:  # pickled under the original module's name, without road_id / lane_id
+        pass
+
+    Lane.__module__, Lane.__qualname__ = ORIGINAL_MODULE, "Lane"
+    with original_package() as mt:
+        mt.Lane = Lane
+        old = Lane()
+        old.__dict__.update(id=3, type=1, polyline=[], entry_lanes=[1], exit_lanes=[2])
+        data = pickle.dumps([old])
+    (tmp_path / "old.pkl").write_bytes(data)
+    with pytest.raises(DataError, match="old.pkl.*road_id"):
+        load_vector_map(tmp_path / "old.pkl")
+
+
+def test_vector_map_keys_and_duplicates():
+    a = DLane(1, -1, np.zeros((2, 3)), exit_lanes=["2_-1", "1_-1"])
+    b = DLane(2, -1, np.ones((2, 3)), entry_lanes=["1_-1"])
+    dup = DLane(1, -1, np.full((2, 3), 5.0))
+    vm = VectorMap(lanes=[a, b, dup])
+    assert vm.duplicate_keys == 1 and len(vm.lanes) == 3  # geometry kept, first holds the key
+    assert vm.lane(1, -1) is a and vm.successors(a) == [b, a] and a.name == "1_-1"
+    assert VectorMap(lanes={(1, -1): a}).lanes == [a]
+    vm.lanes.remove(a)
+    vm.reindex()
+    assert vm.lane(1, -1) is dup and vm.duplicate_keys == 0
 
 
 # ---------------------------------------------------------------------------------------------

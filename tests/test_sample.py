@@ -251,11 +251,11 @@ def make_scene(root, name="scene_a", split="train"):
             write_points(stem.with_suffix(suffix), pts, "ascii" if aid == 2 else "binary")
     vm = VectorMap(
         lanes=[
-            Lane(1, np.array([[-60.0, 0.0, 0.0], [80.0, 0.0, 0.0]]), 1, [], [2]),
-            Lane(2, np.array([[80.0, -3.5, 0.0], [-60.0, -3.5, 0.0]]), 1, [1], []),
+            Lane(1, -1, np.array([[-60.0, 0.0, 0.0], [80.0, 0.0, 0.0]]), 1, [], ["2_-1"]),
+            Lane(2, -1, np.array([[80.0, -3.5, 0.0], [-60.0, -3.5, 0.0]]), 1, ["1_-1"], []),
         ],
         crosswalks=[Crosswalk(5, np.array([[30.0, -8, 0], [34, -8, 0], [34, 8, 0], [30, 8, 0]]))],
-        road_lines=[RoadLine(7, np.array([[-60.0, 1.75, 0.0], [80.0, 1.75, 0.0]]), 2)],
+        road_lines=[RoadLine(7, np.array([[-60.0, 1.75, 0.0], [80.0, 1.75, 0.0]]), "Solid")],
     )
     save_vector_map(vm, d / "map.pkl")
     return d
@@ -767,3 +767,23 @@ def test_config_validation(scene_root):
     ds = V2XSampleDataset(scene_root, "train", CFG)
     with pytest.raises(IndexError, match="index"):
         ds[len(ds)]
+
+
+def test_map_is_loaded_once_per_process(scene_root, monkeypatch):
+    """Every sample of a scene, and every dataset over it, shares one load of its map file."""
+    import riskmm.data.sample as sample_mod
+
+    sample_mod._MAP_CACHE.clear()
+    loads = []
+    real = sample_mod.load_vector_map
+    monkeypatch.setattr(sample_mod, "load_vector_map", lambda p: loads.append(p) or real(p))
+    a = V2XSampleDataset(scene_root, "train", CFG)
+    b = V2XSampleDataset(scene_root, "train", replace(CFG, delay_ms=100))
+    first = a[0]
+    for ds in (a, b):
+        for i in range(len(ds)):
+            ds[i]
+    assert len(loads) == 1
+    other = V2XSampleDataset(scene_root, "train", replace(CFG, map_waypoints=6))[0]  # re-cut
+    assert len(loads) == 2 and other["map_polylines"].shape[1] == 6
+    assert torch.equal(a[0]["map_polylines"], first["map_polylines"])

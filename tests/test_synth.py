@@ -152,16 +152,18 @@ def test_map_pickle_loads_with_the_reader(small_set):
     for scen in sorted(p for p in small_set.glob("*/*") if p.is_dir()):
         vmap = load_vector_map(scen / "map.pkl")
         assert len(vmap.lanes) >= 12 and vmap.crosswalks and vmap.road_lines
-        ids = {ln.id for ln in vmap.lanes}
+        assert vmap.duplicate_keys == 0 and vmap.dynamic_states is None
         for ln in vmap.lanes:
             assert ln.polyline.shape[1] == 3 and len(ln.polyline) >= 2
-            assert set(ln.exit_lanes) <= ids and set(ln.entry_lanes) <= ids
+            assert ln.lane_id == -1 and ln.type == 1
+            # Every entry / exit name resolves to a lane of the map.
+            assert len(vmap.successors(ln)) == len(ln.exit_lanes)
+            assert len(vmap.predecessors(ln)) == len(ln.entry_lanes)
         # The graph is connected: every lane that leads somewhere leads to a lane listing it back.
-        by_id = {ln.id: ln for ln in vmap.lanes}
         for ln in vmap.lanes:
-            for nxt in ln.exit_lanes:
-                assert ln.id in by_id[nxt].entry_lanes
-                np.testing.assert_allclose(ln.polyline[-1], by_id[nxt].polyline[0], atol=1e-6)
+            for nxt in vmap.successors(ln):
+                assert ln.name in nxt.entry_lanes
+                np.testing.assert_allclose(ln.polyline[-1], nxt.polyline[0], atol=1e-6)
 
 
 def test_occlusion_exists_and_cooperation_removes_it(occlusion_set):

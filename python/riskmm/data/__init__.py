@@ -3,7 +3,13 @@ training-sample builder. This file is a plain list of re-exports (one block per 
 # ruff: noqa: F401
 
 from riskmm.data.raster import BevGrid, gather_cell_map, occupancy_flow, rasterize_boxes
-from riskmm.data.sample import SampleConfig, V2XSampleDataset, collate, make_loader
+from riskmm.data.sample import (
+    SampleConfig,
+    V2XSampleDataset,
+    collate,
+    load_scene_map,
+    make_loader,
+)
 from riskmm.data.synth import SynthConfig, generate_dataset
 from riskmm.data.transforms import invert, relative, transform_points, x_to_world, yaw_of
 from riskmm.data.v2xpnp import (
@@ -27,9 +33,13 @@ from riskmm.data.v2xpnp import (
 from riskmm.data.vector_map import (
     Crosswalk,
     DataError,
+    DynamicState,
     Lane,
     RoadLine,
+    TrafficSignalLaneState,
     VectorMap,
+    WalkButton,
+    iter_polylines,
     load_vector_map,
     save_vector_map,
 )

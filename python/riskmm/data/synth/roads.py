@@ -38,6 +38,7 @@ CONFLICT_DIST = 2.4  # m, centre lines closer than this make a conflict
 SIDEWALK_OFFSET = LANE_WIDTH + 2.8  # m, pedestrian path from the road axis
 PARKING_OFFSET = LANE_WIDTH + 1.1  # m, parked-car centre from the road axis
 KINDS = ("crossroad", "t_junction", "roundabout")
+SYNTH_LANE_ID = -1  # every synthetic lane is lane -1 of its own road (see vector_map)
 
 
 def resample(points: np.ndarray, step: float = STEP) -> np.ndarray:
@@ -157,7 +158,7 @@ class RoadNetwork:
     routes: list[Route]
     conflicts: dict[tuple[int, int], Conflict]  # (route a, route b) → conflict, both orders
     crosswalks: list[np.ndarray]  # [4, 2] polygons
-    road_lines: list[tuple[np.ndarray, int]]  # ([K, 2], type)
+    road_lines: list[tuple[np.ndarray, str]]  # ([K, 2], type)
     # ([K, 2] polyline pedestrians walk, arclength where it leaves the curb, where it reaches
     # the other curb)
     ped_paths: list[tuple[np.ndarray, float, float]]
@@ -170,7 +171,11 @@ class RoadNetwork:
         return [i for i, r in enumerate(self.routes) if r.arm_in == arm]
 
     def vector_map(self) -> VectorMap:
-        """The lane graph as the reader's :class:`VectorMap` (z = 0, boundaries ± half a lane)."""
+        """The lane graph as the reader's :class:`VectorMap` (z = 0, boundaries ± half a lane).
+
+        Each lane segment is a road of one lane: ``road_id`` = the segment id, ``lane_id`` = -1
+        (OpenDRIVE's first lane right of the reference line, in driving direction); entry / exit
+        lanes are named ``"<road_id>_<lane_id>"`` as in V2XPnP's maps."""
         lanes = []
         for lid in sorted(self.lanes):
             seg = self.lanes[lid]
@@ -180,11 +185,12 @@ class RoadNetwork:
             boundary = np.concatenate([p + nrm, (p - nrm)[::-1]])  # left side, then right back
             lanes.append(
                 Lane(
-                    id=lid,
+                    road_id=lid,
+                    lane_id=SYNTH_LANE_ID,
                     polyline=_z0(p),
                     type=LANE_TYPE_DRIVING,
-                    entry_lanes=sorted(seg.predecessors),
-                    exit_lanes=sorted(seg.successors),
+                    entry_lanes=[f"{i}_{SYNTH_LANE_ID}" for i in sorted(seg.predecessors)],
+                    exit_lanes=[f"{i}_{SYNTH_LANE_ID}" for i in sorted(seg.successors)],
                     boundary=_z0(boundary),
                 )
             )
@@ -428,7 +434,7 @@ def _finish(kind, arms, lanes, paths, stop, rng, ring_r: float | None = None) ->
                 conflicts[(i, j)] = c
                 conflicts[(j, i)] = Conflict(c.b_enter, c.b_exit, c.a_enter, c.a_exit, c.merge)
 
-    road_lines: list[tuple[np.ndarray, int]] = []
+    road_lines: list[tuple[np.ndarray, str]] = []
     crosswalks, ped_paths, parking = [], [], []
     cw_dist = stop - 2.0
     for th in arms:
