@@ -13,6 +13,7 @@ Batch keys (B samples, A agents padded, T_h history frames, G GT boxes, V vehicl
     agent_ids [B, A] int64, agent_mask [B, A] bool, agent_is_cav [B, A] bool,
     agent_hist_valid [B, A, T_h] bool, agent_time_offset [B, A, T_h] float32 (s),
     agent_to_ego [B, A, 4, 4] float32 (agent's latest frame -> ego frame at t),
+    agent_pose [B, A, 3] float32 (x, y, yaw of that frame in the ego frame),
     map_polylines [ΣS, N_w, 8], map_polyline_mask [ΣS, N_w], map_cell_index [B, H_m, W_m, N_m],
     gt_boxes [B, G, 7] (x, y, z, l, w, h, yaw), gt_classes [B, G], gt_ids [B, G],
     gt_future [B, G, 6, 2], gt_future_yaw [B, G, 6], gt_future_valid [B, G, 6], gt_mask [B, G],
@@ -79,6 +80,7 @@ def toy_batch(
     hist_valid = np.zeros((b_n, a_n, th), bool)
     age = np.zeros((b_n, a_n, th), f32)
     a2e = np.tile(np.eye(4, dtype=f32), (b_n, a_n, 1, 1))
+    agent_pose = np.zeros((b_n, a_n, 3), f32)
     gt_boxes = np.zeros((b_n, boxes, 7), f32)
     gt_future = np.zeros((b_n, boxes, tf, 2), f32)
     gt_future_yaw = np.zeros((b_n, boxes, tf), f32)
@@ -132,6 +134,7 @@ def toy_batch(
             pose = np.zeros(3) if a == 0 else rng.uniform([-20, -15, -math.pi], [20, 15, math.pi])
             t_ae = se2(*pose)
             a2e[b, a] = t_ae
+            agent_pose[b, a] = pose
             e2a = invert(t_ae)
             for k in range(th):
                 hist_valid[b, a, k] = True
@@ -186,6 +189,7 @@ def toy_batch(
         agent_hist_valid=t(hist_valid),
         agent_time_offset=t(age),
         agent_to_ego=t(a2e),
+        agent_pose=t(agent_pose),
         map_polylines=t(np.concatenate(polylines)),
         map_polyline_mask=torch.ones(n_poly, cfg.map_waypoints, dtype=torch.bool),
         map_cell_index=t(np.stack(cells).astype(np.int64)),
