@@ -81,6 +81,9 @@ class ModelConfig:
     box_weight: float = 2.0
     dir_weight: float = 0.2
     pred_weight: float = 1.0
+    # Detections kept per class before rotated NMS (highest scores): bounds NMS on an untrained
+    # head whose scores all pass score_threshold.
+    pre_nms_top_k: int = 1000
     # --- risk recognition and planning (paper Sec. III-B/C) ---
     occupancy_weight: float = 1.0
     flow_weight: float = 1.0
@@ -123,6 +126,7 @@ class ModelConfig:
             "risk_heads",
             "cost_hidden",
             "max_detections",
+            "pre_nms_top_k",
         ):
             _check_int(name, getattr(self, name), 1)
         n = len(self.backbone_layers)
