@@ -205,6 +205,30 @@ def test_decode_perfect_targets_recovers_gt():
     assert ap == 1.0
 
 
+def test_losses_without_gt_and_default_targets():
+    grid = DEMO.data.bev_grid()
+    batch = toy_batch(DEMO.data, seed=4)
+    det, pred = DetectionHead(DEMO.model, grid), PredictionHead(DEMO.model, grid)
+    feature = torch.randn(2, DEMO.model.channels, *grid.shape)
+    out, off = det(feature), pred(feature)
+    t = det.targets(batch)
+    # Targets computed inside the losses equal the shared ones.
+    for k, v in det.loss(out, batch).items():
+        assert v.item() == pytest.approx(det.loss(out, batch, t)[k].item())
+    assert pred.loss(off, out, batch)["pred"].item() == pytest.approx(
+        pred.loss(off, out, batch, t)["pred"].item()
+    )
+    # No GT at all: every anchor negative, box / dir / pred terms 0, still differentiable.
+    batch["gt_mask"][:] = False
+    t = det.targets(batch)
+    assert int(t.labels.abs().sum()) == 0
+    terms = {**det.loss(out, batch, t), **pred.loss(off, out, batch, t)}
+    assert terms["det_cls"].item() > 0
+    assert terms["det_box"].item() == terms["det_dir"].item() == terms["pred"].item() == 0.0
+    sum(terms.values()).backward()
+    assert det.cls.weight.grad is not None
+
+
 def test_decode_limits_and_empty():
     grid = BevGrid(0.0, 0.0, 16.0, 16.0, 1.6)
     cfg = ModelConfig(channels=4, max_detections=5, pre_nms_top_k=20)
