@@ -1,15 +1,19 @@
-"""Samples per second of the training-sample builder (riskmm.data.V2XSampleDataset + collate)
-through a torch DataLoader with num_workers 0 and 2, on scenes written by this script (or by the
-synthetic generator when ``riskmm.data.synth`` exists). Writes the "data" section of RESULTS.md.
+"""The training-sample builder (riskmm.data.V2XSampleDataset + collate): sample size, build time
+against the time of just reading the sample's LiDAR files, and DataLoader throughput with 0, 1
+and 2 workers; next to the padded-pillar path it replaced (issue 8: the same samples plus
+``voxelize_batch`` + ``pillar_point_features`` into ``[M, 32, 10]``). Writes the "data" section
+of RESULTS.md.
 
-    PYTHONPATH=python python benches/data.py [--source auto|synth|fixture] [--scenes 1]
+    PYTHONPATH=python python benches/data.py [--source synth|fixture] [--scenes 1]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -17,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _results import machine, write_section  # noqa: E402
@@ -29,10 +33,12 @@ from riskmm.data import (  # noqa: E402
     V2XSampleDataset,
     VectorMap,
     collate,
+    read_points,
     save_vector_map,
     write_frame,
     write_points,
 )
+from riskmm.data.sample import _WorkerInit  # noqa: E402
 
 
 def _lidar_rings(rng: np.random.Generator, height: float, points: int) -> np.ndarray:
@@ -85,17 +91,13 @@ def write_fixture(root: Path, scenes: int, points: int, seed: int = 0) -> str:
                 stem = d / str(aid) / f"{ts:06d}"
                 write_frame(stem.with_suffix(".yaml"), pose, objs)
                 write_points(stem.with_suffix(".bin" if aid < 0 else ".pcd"), pts)
+        line = lambda y: np.array([[-120.0, y, 0.0], [120.0, y, 0.0]])  # noqa: E731
         vm = VectorMap(
-            lanes=[
-                Lane(i, np.array([[-120.0, y, 0.0], [120.0, y, 0.0]]), 1)
-                for i, y in enumerate((-3.5, 0.0, 3.5))
-            ],
+            lanes=[Lane(i, -1, line(y), 1) for i, y in enumerate((-3.5, 0.0, 3.5))],
             crosswalks=[
                 Crosswalk(10, np.array([[10.0, -6, 0], [14, -6, 0], [14, 6, 0], [10, 6, 0]]))
             ],
-            road_lines=[
-                RoadLine(20, np.array([[-120.0, y, 0], [120.0, y, 0]]), 2) for y in (-5.25, 5.25)
-            ],
+            road_lines=[RoadLine(20 + i, line(y), "Solid") for i, y in enumerate((-5.25, 5.25))],
         )
         save_vector_map(vm, d / "map.pkl")
     return f"fixture ({scenes} straight-road scenes, 4 agents, {points} points per cloud)"
@@ -106,85 +108,217 @@ def write_synth(root: Path, scenes: int, seed: int = 0) -> str:
 
     cfg = SynthConfig(split=(1.0, 0.0, 0.0))
     generate_dataset(root, scenes, seed, config=cfg, progress=False)
-    return f"riskmm.data.synth ({scenes} scenes, seed {seed}, default SynthConfig, all train)"
+    return f"`riskmm synth` ({scenes} scene(s), seed {seed}, default SynthConfig, all train)"
 
 
-def run(ds, workers: int, batch: int, passes: int, context: str | None = None):
-    """Seconds for ``passes`` epochs (after one warm-up batch), samples, pillars per sample."""
-    kw = {"persistent_workers": True, "multiprocessing_context": context} if workers else {}
-    loader = DataLoader(ds, batch_size=batch, num_workers=workers, collate_fn=collate, **kw)
+# ---------------------------------------------------------------------------------------------
+# The padded-pillar path of before issue 8, rebuilt on top of today's samples for comparison
+
+
+class PaddedPillars(Dataset):
+    """Today's sample with its points replaced by what the sample held before issue 8:
+    ``pillar_features [M, 32, 10]``, ``pillar_coords [M, 4]`` (cloud, z, y, x),
+    ``pillar_num_points [M]`` (``max_voxels`` 32000 per cloud)."""
+
+    def __init__(self, ds: V2XSampleDataset):
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int) -> dict:
+        from riskmm.ops import pillar_point_features, voxelize_batch
+
+        s = self.ds[i]
+        cfg = self.ds.cfg
+        n_clouds = len(s["agent_ids"]) * cfg.history
+        sizes = torch.bincount(s["point_cloud"], minlength=n_clouds).tolist()
+        clouds = list(torch.split(s.pop("points"), sizes))
+        s.pop("point_cloud")
+        kw = dict(voxel_size=cfg.voxel_size, pc_range=cfg.pc_range)
+        vox, coords, npts = voxelize_batch(clouds, max_points=32, max_voxels=32000, **kw)
+        s["pillar_features"] = pillar_point_features(vox, npts, coords, **kw)
+        s["pillar_coords"], s["pillar_num_points"] = coords, npts
+        return s
+
+
+def collate_pillars(samples: list[dict]) -> dict:
+    keys = ("pillar_features", "pillar_coords", "pillar_num_points")
+    pillars = [{k: s.pop(k) for k in keys} for s in samples]
+    for s in samples:  # collate wants the point fields; the pillars travel beside them
+        s["points"], s["point_cloud"] = torch.zeros(0, 4), torch.zeros(0, dtype=torch.int64)
+    out = collate(samples)
+    for k in keys:
+        out[k] = torch.cat([p[k] for p in pillars])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def nbytes(sample: dict) -> int:
+    return sum(v.numel() * v.element_size() for v in sample.values() if torch.is_tensor(v))
+
+
+def lidar_paths(ds: V2XSampleDataset, i: int) -> list[Path]:
+    """The LiDAR files sample i reads (its agents' valid history frames)."""
+    s = ds[i]
+    si, _, t = ds.index[i]
+    agents = ds.scenes[si].scenario.agents
+    paths = []
+    for a, aid in enumerate(s["agent_ids"].tolist()):
+        for k in range(ds.cfg.history):
+            if s["agent_hist_valid"][a, k]:
+                ts = t - round(float(s["agent_time_offset"][a, k]) / 0.1)
+                paths.append(agents[aid].lidar_paths[ts])
+    return paths
+
+
+def per_sample_times(ds, n: int) -> dict[str, list[float]]:
+    """Per sample, wall and CPU seconds of: the build (``ds[i]``); reading its LiDAR files and
+    holding them (what any builder must do at least); reading them one by one, each dropped
+    before the next is read (the allocator then reuses one buffer: a lower bound)."""
+    out: dict[str, list[float]] = {}
+
+    def timed(name, fn):
+        w, c = time.perf_counter(), time.process_time()
+        r = fn()
+        out.setdefault(name, []).append(time.perf_counter() - w)
+        out.setdefault(name + "_cpu", []).append(time.process_time() - c)
+        return r
+
+    for i in range(n):
+        paths = lidar_paths(ds, i)
+        for p in paths:  # the page cache warm for every timing
+            read_points(p)
+        timed("read_drop", lambda paths=paths: [len(read_points(p)) for p in paths])
+        held = timed("read_hold", lambda paths=paths: [read_points(p) for p in paths])
+        del held
+        s = timed("build", lambda i=i: ds[i])
+        out.setdefault("bytes", []).append(nbytes(s))
+        del s
+    return out
+
+
+def throughput(ds, workers: int, batch: int, passes: int, collate_fn) -> float:
+    """Samples per second over ``passes`` epochs, worker start-up and the first batch excluded."""
+    kw = {}
+    if workers:  # as make_loader sets them up
+        kw = dict(persistent_workers=True, multiprocessing_context="fork")
+        kw["worker_init_fn"] = _WorkerInit(None)
+    loader = DataLoader(ds, batch_size=batch, num_workers=workers, collate_fn=collate_fn, **kw)
     it = iter(loader)
-    next(it)  # worker start-up and first batch excluded
-    n, pillars = 0, 0
+    next(it)
+    n = 0
     t0 = time.perf_counter()
     for p in range(passes):
         for b in it if p == 0 else loader:
             n += len(b["index"])
-            pillars += b["pillar_coords"].shape[0]
-    return time.perf_counter() - t0, n, pillars // max(n, 1)
+    secs = time.perf_counter() - t0
+    del it, loader
+    return n / secs
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--source", choices=("auto", "synth", "fixture"), default="auto")
+    ap.add_argument("--source", choices=("synth", "fixture"), default="synth")
     ap.add_argument("--scenes", type=int, default=1)
     ap.add_argument("--points", type=int, default=30000, help="points per cloud (fixture)")
     ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--passes", type=int, default=1)
+    ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--no-padded", action="store_true", help="skip the old padded-pillar path")
     args = ap.parse_args()
-    source = args.source
-    if source == "auto":
-        try:
-            import riskmm.data.synth  # noqa: F401
-
-            source = "synth"
-        except ImportError:
-            source = "fixture"
     tmp = Path(tempfile.mkdtemp(prefix="riskmm_bench_data_"))
     try:
         t0 = time.perf_counter()
-        if source == "synth":
+        if args.source == "synth":
             what = write_synth(tmp, args.scenes)
         else:
             what = write_fixture(tmp, args.scenes, args.points)
         t_write = time.perf_counter() - t0
-        t0 = time.perf_counter()
         ds = V2XSampleDataset(tmp, "train", SampleConfig())
-        t_index = time.perf_counter() - t0
-        ds_raw = V2XSampleDataset(tmp, "train", SampleConfig(point_features=False))
-        print(f"{what}: {len(ds)} samples, written in {t_write:.1f} s, indexed in {t_index:.2f} s")
+        n = len(ds)
+        print(f"{what}: {n} samples, written in {t_write:.1f} s")
+        ds[0]  # the map and the frames of the first sample: not part of the timings
+        t = per_sample_times(ds, n)
+        med = {k: statistics.median(v) for k, v in t.items()}
+        ratio = med["build"] / med["read_hold"]
+        s0 = ds[0]
+        n_points = statistics.median(len(ds[i]["points"]) for i in range(min(n, 5)))
         rows = []
-        cases = [(ds, 0, None, ""), (ds, 2, "fork", ""), (ds, 2, "spawn", "")]
-        cases += [(ds_raw, 0, None, ", raw voxels"), (ds_raw, 2, "fork", ", raw voxels")]
-        for data, workers, context, extra in cases:
-            secs, n, pillars = run(data, workers, args.batch, args.passes, context)
-            label = f"{workers}" + (f" ({context}{extra})" if context else extra)
-            rows.append((label, n, secs, n / secs, pillars))
-            print(f"num_workers={label}: {n} samples in {secs:.2f} s = {n / secs:.1f} samples/s")
+        for workers in (0, 1, 2):
+            rate = throughput(ds, workers, args.batch, args.passes, collate)
+            rows.append(("points (today)", workers, rate))
+            print(f"num_workers={workers}: {rate:.1f} samples/s")
+        old = None
+        if not args.no_padded:
+            pp = PaddedPillars(ds)
+            pp[0]
+            t_old, size_old = [], []
+            for i in range(n):
+                t0 = time.perf_counter()
+                s = pp[i]
+                t_old.append(time.perf_counter() - t0)
+                size_old.append(nbytes(s))
+            old = (statistics.median(t_old), statistics.median(size_old))
+            for workers in (0, 2):
+                rate = throughput(pp, workers, args.batch, args.passes, collate_pillars)
+                rows.append(("padded pillars (before)", workers, rate))
+                print(f"padded pillars, num_workers={workers}: {rate:.1f} samples/s")
+        mb = med["bytes"] / 1e6
         cmd = "PYTHONPATH=python python benches/data.py " + " ".join(sys.argv[1:])
+        base = {w: r for kind, w, r in rows if kind == "points (today)"}
+        ms = lambda k: f"{1e3 * med[k]:.1f} ms (CPU {1e3 * med[k + '_cpu']:.1f} ms)"  # noqa: E731
         body = [
-            "## data: sample builder throughput",
+            "## data: sample builder",
             "",
             f"Command: `{cmd.strip()}`  ",
-            f"Machine: {machine()}  ",
-            f"Data: {what}; {len(ds)} samples (ego CAV key frames with full history and future), "
-            f"default `SampleConfig` (5 history clouds per agent, pillars, 176x100 occupancy/flow, "
-            f"map 88x50x5 cells), batch {args.batch}, collate included; torch threads "
-            f"{torch.get_num_threads()}.",
+            f"Machine: {machine()}; the {os.cpu_count()} cores are shared with other jobs, so "
+            "absolute times are noisy (CPU times are given too); ratios come from the same run.  ",
+            f"Data: {what}; {n} samples (ego CAV key frames with full history and future), "
+            f"default `SampleConfig` ({len(s0['agent_ids'])} agents x 5 history clouds, "
+            f"~{n_points / 1e3:.0f}k points per sample inside the voxel grid, 176x100 "
+            f"occupancy/flow, map 88x50x5 cells); batch {args.batch}, collate included, "
+            f"{args.passes} passes.",
             "",
-            "| num_workers | samples | seconds | samples/s | ms/sample | pillars/sample |",
-            "|---:|---:|---:|---:|---:|---:|",
+            "| per sample (median over the samples) | value |",
+            "|---|---:|",
+            f"| size of the tensors | {mb:.1f} MB |",
+            f"| build (`dataset[i]`) | {ms('build')} |",
+            f"| reading its {len(lidar_paths(ds, 0))} LiDAR files, holding them | "
+            f"{ms('read_hold')} |",
+            f"| reading them one at a time, each dropped (lower bound) | {ms('read_drop')} |",
+            f"| build / read (held) | {ratio:.2f}x (CPU "
+            f"{med['build_cpu'] / med['read_hold_cpu']:.2f}x; against the lower bound "
+            f"{med['build'] / med['read_drop']:.2f}x) |",
         ]
-        for w, n, secs, rate, pil in rows:
-            body.append(f"| {w} | {n} | {secs:.2f} | {rate:.1f} | {1000 / rate:.1f} | {pil} |")
+        if old is not None:
+            body += [
+                f"| padded-pillar path (before issue 8): size | {old[1] / 1e6:.1f} MB |",
+                f"| padded-pillar path: build | {1e3 * old[0]:.1f} ms "
+                f"({old[0] / med['read_hold']:.1f}x the held read) |",
+            ]
         body += [
             "",
-            f"Speed-up with 2 workers: {rows[1][3] / rows[0][3]:.2f}x (fork), "
-            f"{rows[2][3] / rows[0][3]:.2f}x (spawn). All workers run the Rust ops (they rebuild "
-            "their thread pool after a fork). Worker start-up and the first batch are excluded. "
-            "Raw voxels: `point_features=False` (``pillar_voxels [M, 32, 4]`` instead of the 10 "
-            "point features, which the model then computes). A sample's padded pillar tensors are "
-            "large (M x 32 x 10 float32), so moving them between processes weighs on workers.",
+            "| sample format | num_workers | samples/s | vs 0 workers |",
+            "|---|---:|---:|---:|",
+        ]
+        ref = {}
+        for kind, w, r in rows:
+            ref.setdefault(kind, r)
+            body.append(f"| {kind} | {w} | {r:.1f} | {r / ref[kind]:.2f}x |")
+        body += [
+            "",
+            f"Goals (issue 8): <= 25 MB per sample (got {mb:.1f} MB); build <= 5x the read of "
+            f"its clouds (got {ratio:.2f}x wall against the held read); DataLoader workers that "
+            f"speed up (2 workers: {base[2] / base[0]:.2f}x, 1 worker: {base[1] / base[0]:.2f}x; "
+            "with 1 worker the main process only receives batches, so its gain shows when the "
+            "training step runs beside it). The builder is numpy only (no Rust op); a batch is "
+            "collated in the worker straight into shared memory (no second copy), and workers "
+            "keep freed memory for reuse (glibc `mallopt`, as `make_loader` sets them up). "
+            "Worker start-up and the first batch are excluded. The padded-pillar rows run "
+            "today's builder plus `voxelize_batch` + `pillar_point_features` (max 32 points, "
+            "32000 pillars per cloud), i.e. what the sample held before issue 8.",
         ]
         write_section("data", "\n".join(body))
     finally:

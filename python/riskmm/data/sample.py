@@ -86,7 +86,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from riskmm.data.raster import (
     BevGrid,
@@ -99,7 +99,6 @@ from riskmm.data.transforms import (
     boxes_to_frame,
     invert,
     to_local_xy_yaw,
-    transform_points,
     x_to_world,
     yaw_of,
 )
@@ -392,8 +391,8 @@ class V2XSampleDataset(Dataset):
         pc = np.asarray(cfg.pc_range, np.float64)
         vs = np.asarray(cfg.voxel_size, np.float64)
         cells = np.round((pc[3:] - pc[:3]) / vs)
-        self._grid_lo = pc[:3] - 1e-3 * vs
-        self._grid_hi = pc[:3] + cells * vs + 1e-3 * vs
+        self._grid_lo = (pc[:3] - 1e-3 * vs).astype(np.float32)
+        self._grid_hi = (pc[:3] + cells * vs + 1e-3 * vs).astype(np.float32)
 
     def _preload(self, frames: dict[int, _AgentFrames], ego: int, t: int, bad: list[str]) -> None:
         """Parses the frames sample (ego, t) reads from the agents' files (bad ones are dropped
@@ -542,7 +541,7 @@ class V2XSampleDataset(Dataset):
         n_a = len(agents.ids)
         hist_valid = np.zeros((n_a, th), bool)
         age = np.zeros((n_a, th))
-        clouds, cloud_ids = [], []
+        clouds, keeps, cloud_ids = [], [], []
         for ai, (aid, s) in enumerate(zip(agents.ids, agents.sent, strict=True)):
             af = scene.frames[aid]
             latest_inv = invert(af[s].lidar_to_world)
@@ -557,23 +556,47 @@ class V2XSampleDataset(Dataset):
                     continue
                 hist_to_latest = latest_inv @ f.lidar_to_world
                 # The latest frame (and a standing infrastructure unit) needs no move.
-                if np.abs(hist_to_latest - _EYE4).max() > 1e-9:
-                    pts = transform_points(hist_to_latest, pts)
-                clouds.append(self._crop(pts))
+                moved = np.abs(hist_to_latest - _EYE4).max() > 1e-9
+                pts = np.require(pts, np.float32, "CW")  # ours to change (a fresh read)
+                clouds.append(pts)
+                keeps.append(self._move_and_crop(pts, hist_to_latest if moved else None))
                 cloud_ids.append(ai * th + k)
                 hist_valid[ai, k] = True
-        points = np.concatenate(clouds) if clouds else np.zeros((0, 4), np.float32)
-        sizes = [len(c) for c in clouds]
+        # Cropped straight into one array: few allocations, as page faults cost more than the
+        # arithmetic here.
+        sizes = [int(keep.sum()) for keep in keeps]
+        points = np.empty((sum(sizes), 4), np.float32)
+        start = 0
+        for pts, keep, n in zip(clouds, keeps, sizes, strict=True):
+            if n == len(pts):
+                points[start : start + n] = pts
+            else:  # np.compress: much faster than boolean indexing of rows
+                np.compress(keep, pts, axis=0, out=points[start : start + n])
+            start += n
         point_cloud = np.repeat(np.asarray(cloud_ids, np.int64), sizes)
-        return _Lidar(points.astype(np.float32, copy=False), point_cloud, hist_valid, age)
+        return _Lidar(points, point_cloud, hist_valid, age)
 
-    def _crop(self, pts: np.ndarray) -> np.ndarray:
-        """The finite points inside the voxel grid (module docstring, LiDAR)."""
+    def _move_and_crop(self, pts: np.ndarray, move: np.ndarray | None) -> np.ndarray:
+        """Applies ``move`` to ``pts [N, 4]`` in place (if any) and returns which points are
+        finite and inside the voxel grid (module docstring, LiDAR). One pass: the moved columns
+        are checked while they are contiguous temporaries."""
+        if move is None:
+            x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        else:
+            r = move[:3, :3].astype(np.float32)
+            o = move[:3, 3].astype(np.float32)
+            x0, y0, z0 = pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy()
+            x, y, z = (r[i, 0] * x0 + r[i, 1] * y0 + r[i, 2] * z0 + o[i] for i in range(3))
+            pts[:, 0], pts[:, 1], pts[:, 2] = x, y, z
         lo, hi = self._grid_lo, self._grid_hi
         keep = np.isfinite(pts[:, 3])
-        for i in range(3):
-            keep &= (pts[:, i] >= lo[i]) & (pts[:, i] <= hi[i])  # NaN compares False
-        return pts if keep.all() else np.compress(keep, pts, axis=0)  # (faster than pts[keep])
+        for i, c in enumerate((x, y, z)):
+            keep &= (c >= lo[i]) & (c <= hi[i])  # NaN compares False
+        return keep
+
+    def _in_grid(self, pts: np.ndarray) -> np.ndarray:
+        """Which points are finite and inside the voxel grid (module docstring, LiDAR)."""
+        return self._move_and_crop(pts, None)
 
     def _ground_truth(self, scene: _Scene, agents: _Agents, t: int) -> _GroundTruth:
         """Stage 3: the GT union at t .. t + 5F, the ego's own box found and removed, the objects
@@ -856,14 +879,34 @@ VEH_KEYS = (
 RASTER_KEYS = ("occupancy", "flow")
 
 
+def _empty(shape: Sequence[int], like: torch.Tensor) -> torch.Tensor:
+    """An uninitialised tensor of ``like``'s dtype; inside a DataLoader worker it is allocated in
+    shared memory, so sending the batch to the main process does not copy it once more (what
+    torch's default_collate does)."""
+    if get_worker_info() is None:
+        return like.new_empty(shape)
+    storage = like._typed_storage()._new_shared(math.prod(shape), device=like.device)
+    return like.new(storage).view(tuple(shape))
+
+
+def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:
+    shape = (sum(t.shape[0] for t in tensors), *tensors[0].shape[1:])
+    return torch.cat(tensors, out=_empty(shape, tensors[0]))
+
+
+def _stack(tensors: list[torch.Tensor]) -> torch.Tensor:
+    return torch.stack(tensors, out=_empty((len(tensors), *tensors[0].shape), tensors[0]))
+
+
 def _pad(tensors: list[torch.Tensor], fill: torch.Tensor | None = None):
     """``[B, n_max, ...]`` (zeros, or ``fill`` in padded rows) and the mask ``[B, n_max]``."""
     n = max(t.shape[0] for t in tensors)
     first = tensors[0]
+    out = _empty((len(tensors), n, *first.shape[1:]), first)
     if fill is None:
-        out = first.new_zeros((len(tensors), n, *first.shape[1:]))
+        out.zero_()
     else:
-        out = fill.to(first.dtype).expand(len(tensors), n, *first.shape[1:]).clone()
+        out.copy_(fill.to(first.dtype).expand_as(out))
     mask = torch.zeros((len(tensors), n), dtype=torch.bool)
     for i, t in enumerate(tensors):
         out[i, : t.shape[0]] = t
@@ -903,19 +946,50 @@ def collate(samples: list[dict]) -> dict:
             out[k], mask = _pad([s[k] for s in samples], fill)
         out[mask_name] = mask
     n_a, th = out["agent_hist_valid"].shape[1:]
-    out["points"] = torch.cat([s["points"] for s in samples])
-    out["point_cloud"] = torch.cat([s["point_cloud"] + b * n_a * th for b, s in enumerate(samples)])
+    out["points"] = _cat([s["points"] for s in samples])
+    out["point_cloud"] = _cat([s["point_cloud"] for s in samples])
+    start = 0
+    for b, s in enumerate(samples):
+        n = len(s["point_cloud"])
+        out["point_cloud"][start : start + n] += b * n_a * th
+        start += n
     for k in RASTER_KEYS:
-        out[k] = torch.stack([s[k] for s in samples])
-    cells, offset = [], 0
-    for s in samples:
-        ci = s["map_cell_index"]
-        cells.append(torch.where(ci >= 0, ci + offset, ci))
+        out[k] = _stack([s[k] for s in samples])
+    out["map_polylines"] = _cat([s["map_polylines"] for s in samples])
+    out["map_polyline_mask"] = _cat([s["map_polyline_mask"] for s in samples])
+    out["map_cell_index"] = cells = _stack([s["map_cell_index"] for s in samples])
+    offset = 0
+    for b, s in enumerate(samples):
+        cells[b][cells[b] >= 0] += offset
         offset += s["map_polylines"].shape[0]
-    out["map_polylines"] = torch.cat([s["map_polylines"] for s in samples])
-    out["map_polyline_mask"] = torch.cat([s["map_polyline_mask"] for s in samples])
-    out["map_cell_index"] = torch.stack(cells)
     return out
+
+
+def _keep_freed_memory() -> None:
+    """glibc only: keep freed blocks of up to 32 MB in the heap instead of handing them back to
+    the OS. A sample allocates and frees some 30 MB of clouds and rasters; by default each of those
+    blocks is mmap'ed afresh and every page faulted in again, which costs about as much as the
+    numpy work on a small VM. A no-op elsewhere."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 256 << 20)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
+class _WorkerInit:
+    """A DataLoader worker's start: :func:`_keep_freed_memory`, then the caller's own init."""
+
+    def __init__(self, then: Callable[[int], None] | None):
+        self.then = then
+
+    def __call__(self, worker_id: int) -> None:
+        _keep_freed_memory()
+        if self.then is not None:
+            self.then(worker_id)
 
 
 def make_loader(
@@ -928,9 +1002,12 @@ def make_loader(
     **kwargs,
 ) -> DataLoader:
     """A DataLoader with :func:`collate` and persistent workers (forked by default). Shuffling
-    draws from a generator seeded with ``seed``. Other arguments go to DataLoader."""
+    draws from a generator seeded with ``seed``. In each worker, freed memory is kept for reuse
+    (``_keep_freed_memory``; glibc), then ``worker_init_fn`` runs if given. Other arguments go to
+    DataLoader."""
     if num_workers > 0:
         kwargs.setdefault("persistent_workers", True)
+        kwargs["worker_init_fn"] = _WorkerInit(kwargs.get("worker_init_fn"))
     gen = torch.Generator().manual_seed(seed) if shuffle else None
     return DataLoader(
         dataset,

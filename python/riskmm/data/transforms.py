@@ -59,15 +59,24 @@ def relative(a_to_world: np.ndarray, b_to_world: np.ndarray) -> np.ndarray:
     return invert(b_to_world) @ np.asarray(a_to_world, dtype=np.float64)
 
 
-def transform_points(t: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Applies ``t [4, 4]`` to ``points [..., >=3]`` (extra columns, e.g. intensity, kept)."""
+def transform_points(
+    t: np.ndarray, points: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Applies ``t [4, 4]`` to ``points [..., >=3]`` (extra columns, e.g. intensity, kept).
+
+    ``out``: where to write (may be ``points`` itself: in place); a new array by default.
+    """
     t = np.asarray(t)
     pts = np.asarray(points)
-    out = pts.copy()
     # Column by column in the points' dtype: for float32 clouds this is several times faster
     # than a matmul on the strided [..., :3] view (and uses no BLAS threads in a worker).
     r, o = t[:3, :3].astype(pts.dtype), t[:3, 3].astype(pts.dtype)
     x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
+    if out is None:
+        out = np.empty_like(pts)
+        out[..., 3:] = pts[..., 3:]
+    elif np.shares_memory(out, pts):
+        x, y, z = x.copy(), y.copy(), z.copy()
     for i in range(3):
         out[..., i] = r[i, 0] * x + r[i, 1] * y + r[i, 2] * z + o[i]
     return out

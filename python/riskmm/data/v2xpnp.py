@@ -246,9 +246,9 @@ def _pcd_binary(p: str, header: dict[str, list[str]], body: bytes, n: int) -> np
             f"{p}: truncated PCD: header promises {n} points ({n * dt.itemsize} bytes), "
             f"the data holds {len(body)} bytes"
         )
-    rec = np.frombuffer(body, dtype=dt, count=n)
     if not {"x", "y", "z"} <= set(fields) or any(dt[f].shape for f in ("x", "y", "z")):
         raise DataError(f"{p}: PCD has fields {tuple(fields)}, needs x y z")
+    rec = np.frombuffer(body, dtype=dt, count=n)
     out = np.zeros((n, 4), np.float32)
     for k, f in enumerate(("x", "y", "z")):
         out[:, k] = rec[f]
@@ -256,6 +256,20 @@ def _pcd_binary(p: str, header: dict[str, list[str]], body: bytes, n: int) -> np
     if inten is not None:
         out[:, 3] = rec[inten]
     return out
+
+
+_PCD_HEAD = 8192
+
+
+def _plain_xyzi(header: dict[str, list[str]]) -> bool:
+    """Fields exactly x y z intensity, float32, one each."""
+    return (
+        header.get("FIELDS", [])[:3] == ["x", "y", "z"]
+        and header.get("FIELDS", [])[3:] in (["intensity"], ["i"], ["reflectance"])
+        and header.get("SIZE") == ["4"] * 4
+        and header.get("TYPE") == ["F"] * 4
+        and header.get("COUNT", ["1"] * 4) == ["1"] * 4
+    )
 
 
 def read_points(path: str | os.PathLike) -> np.ndarray:
@@ -281,12 +295,26 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
     if suffix != ".pcd":
         raise DataError(f"{p}: unknown LiDAR file type {suffix!r} (expected .pcd or .bin)")
     try:
-        raw = Path(p).read_bytes()
+        with open(p, "rb") as fh:
+            raw = fh.read(_PCD_HEAD)  # the header (at most 4 KiB) and the start of the data
+            header, start = _pcd_header(p, raw)
+            n = _pcd_count(p, header)
+            data = (header["DATA"] or [""])[0].lower()
+            if data == "binary" and _plain_xyzi(header):
+                # The usual layout (what riskmm synth writes): the data is the [N, 4] array,
+                # read straight into it.
+                fh.seek(start)
+                out = np.fromfile(fh, dtype="<f4", count=4 * n)
+                if out.size < 4 * n:
+                    raise DataError(
+                        f"{p}: truncated PCD: header promises {n} points ({16 * n} bytes), "
+                        f"the data holds {4 * out.size} bytes"
+                    )
+                return out.reshape(n, 4).astype(np.float32, copy=False)
+            if len(raw) == _PCD_HEAD:
+                raw += fh.read()
     except OSError as e:
         raise DataError(f"{p}: cannot read PCD ({e.strerror or e})") from None
-    header, start = _pcd_header(p, raw)
-    n = _pcd_count(p, header)
-    data = (header["DATA"] or [""])[0].lower()
     if data == "binary":
         out = _pcd_binary(p, header, raw[start:], n)
         if out is not None:
