@@ -391,3 +391,55 @@ def test_occlusion_stats_max_frames_counts_in_total(small_set, tmp_path):
     # Each scene has 7 key frames: max_frames=7 is exactly the first scene (not 7 per scene).
     assert occlusion_stats(small_set, max_frames=7) == occlusion_stats(tmp_path)
     assert occlusion_stats(small_set)["vehicles"] > occlusion_stats(tmp_path)["vehicles"]
+
+
+def test_cli_small_demo_set_with_stats(tmp_path, capsys):
+    """16 beams x 512 azimuths (a small, fast demo set), denser traffic, the statistic after."""
+    args = ["synth", "--out", str(tmp_path), "--scenes", "1", "--duration", "1.5", "--warmup", "2"]
+    args += ["--beams", "16", "--azimuths", "512", "--spawn-rate", "0.2", "--no-progress"]
+    assert main([*args, "--stats"]) == 0
+    out = capsys.readouterr().out
+    assert "wrote 1 scenes" in out and "GT vehicles within 50 m of an ego CAV" in out
+    scen = next(tmp_path.glob("*/*"))
+    pts = read_points(scen / "1" / "000005.pcd")
+    assert 1000 < len(pts) <= 16 * 512
+    assert main([*args, "--overwrite", "--spawn-rate", "0"]) == 2
+
+
+def test_points_in_boxes_matches_a_loop_over_boxes():
+    """The vectorised count equals the plain per-box test, with overlapping and rotated boxes
+    and points on and near the faces."""
+    from riskmm.data.synth.stats import _points_in_boxes
+
+    rng = np.random.default_rng(2)
+    boxes = np.concatenate(
+        [
+            rng.uniform(-20, 20, (30, 2)),
+            rng.uniform(0, 1, (30, 1)),
+            rng.uniform(0.5, 12, (30, 2)),
+            rng.uniform(1, 3, (30, 1)),
+            rng.uniform(-math.pi, math.pi, (30, 1)),
+        ],
+        1,
+    )
+    boxes[5:8, :2] = boxes[4, :2]  # stacked boxes: cells with several
+    pts = np.concatenate([rng.uniform([-30, -30, -1], [30, 30, 4], (20000, 3))])
+    # Points exactly on the inflated faces of box 0.
+    x, y, z, ln, wd, ht, yaw = boxes[0]
+    c, s = math.cos(yaw), math.sin(yaw)
+    lx = np.array([ln / 2 + 0.15, -ln / 2 - 0.15, 0.0])
+    face = np.stack([x + c * lx, y + s * lx, np.full(3, z)], 1)
+    pts = np.concatenate([pts, face])
+    want = np.zeros(len(boxes), np.int64)
+    for k, (x, y, z, ln, wd, ht, yaw) in enumerate(boxes):
+        d = pts - [x, y, z]
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        want[k] = (
+            (np.abs(lx) <= ln / 2 + 0.15) & (np.abs(ly) <= wd / 2 + 0.15)
+            & (np.abs(d[:, 2]) <= ht / 2 + 0.15)
+        ).sum()  # fmt: skip
+    got = _points_in_boxes(pts, boxes, 0.15)
+    np.testing.assert_array_equal(got, want)
+    assert want.sum() > 500 and want[5] > 0
+    assert _points_in_boxes(pts, np.zeros((0, 7)), 0.15).shape == (0,)

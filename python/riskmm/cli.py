@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 import riskmm
@@ -22,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_synth(sub) -> None:
     from riskmm.data.synth.roads import KINDS
+    from riskmm.data.synth.traffic import TrafficConfig
 
     p = sub.add_parser(
         "synth",
@@ -50,8 +52,20 @@ def _add_synth(sub) -> None:
         default=list(KINDS),
         help="road networks, cycled over the scenes",
     )
-    p.add_argument("--beams", type=int, default=32, help="LiDAR beams per sensor")
+    p.add_argument(
+        "--beams",
+        type=int,
+        default=32,
+        help="LiDAR beams per sensor (e.g. 16 with --azimuths 512 for a small, fast demo set)",
+    )
     p.add_argument("--azimuths", type=int, default=1024, help="LiDAR azimuth steps per turn")
+    p.add_argument(
+        "--spawn-rate",
+        type=float,
+        default=TrafficConfig.spawn_rate,
+        metavar="R",
+        help="new vehicles per second per arm (traffic density)",
+    )
     p.add_argument(
         "--range",
         type=float,
@@ -101,6 +115,13 @@ def _synth(args: argparse.Namespace) -> int:
         split=tuple(args.split),
         raw_frames=args.raw_frames,
     )
+    if not (args.spawn_rate > 0 and math.isfinite(args.spawn_rate)):
+        print(
+            f"riskmm synth: error: --spawn-rate: must be > 0, got {args.spawn_rate}",
+            file=sys.stderr,
+        )
+        return 2
+    cfg = replace(cfg, traffic=replace(cfg.traffic, spawn_rate=args.spawn_rate))
     cfg = replace(
         cfg,
         cav_lidar=replace(
@@ -125,7 +146,7 @@ def _synth(args: argparse.Namespace) -> int:
         return 2
     print(f"wrote {len(paths)} scenes under {args.out}")
     if args.stats:
-        st = occlusion_stats(args.out)
+        st = occlusion_stats(args.out, progress=not args.no_progress)
         print(
             f"GT vehicles within 50 m of an ego CAV: {int(st['vehicles'])}; without ego points: "
             f"{int(st['no_ego_points'])}; of those seen by another agent: "
