@@ -391,6 +391,9 @@ def test_occlusion_stats_max_frames_counts_in_total(small_set, tmp_path):
     # Each scene has 7 key frames: max_frames=7 is exactly the first scene (not 7 per scene).
     assert occlusion_stats(small_set, max_frames=7) == occlusion_stats(tmp_path)
     assert occlusion_stats(small_set)["vehicles"] > occlusion_stats(tmp_path)["vehicles"]
+    assert occlusion_stats(small_set, workers=2) == occlusion_stats(small_set)
+    with pytest.raises(ValueError, match="workers"):
+        occlusion_stats(small_set, workers=0)
 
 
 def test_cli_small_demo_set_with_stats(tmp_path, capsys):

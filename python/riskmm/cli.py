@@ -82,7 +82,12 @@ def _add_synth(sub) -> None:
         metavar=("TRAIN", "VAL", "TEST"),
         help="fractions of scenes per split",
     )
-    p.add_argument("--workers", type=int, default=1, help="scenes generated in parallel")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes (scenes generated / frames counted in parallel)",
+    )
     p.add_argument(
         "--overwrite",
         action="store_true",
@@ -146,7 +151,7 @@ def _synth(args: argparse.Namespace) -> int:
         return 2
     print(f"wrote {len(paths)} scenes under {args.out}")
     if args.stats:
-        st = occlusion_stats(args.out, progress=not args.no_progress)
+        st = occlusion_stats(args.out, progress=not args.no_progress, workers=args.workers)
         print(
             f"GT vehicles within 50 m of an ego CAV: {int(st['vehicles'])}; without ego points: "
             f"{int(st['no_ego_points'])}; of those seen by another agent: "

@@ -74,6 +74,52 @@ def _world_cloud(path: Path, frame) -> np.ndarray:
     return p[:, :3] @ t[:3, :3].T + t[:3, 3]
 
 
+def _frame_counts(job) -> tuple[int, int, int]:
+    """(vehicles, without ego points, of those seen by another agent) at one key frame, summed
+    over its CAV egos (see :func:`occlusion_stats`)."""
+    scen, agents, ts, radius, comm_range, margin = job
+    cavs = [a for a in agents if a > 0]
+    total = hidden = rescued = 0
+    frames = {a: read_frame(scen / str(a) / f"{ts:06d}.yaml") for a in agents}
+    pos = {a: f.lidar_to_world[:2, 3] for a, f in frames.items()}
+    objs = {}
+    for f in frames.values():
+        objs.update(f.objects)
+    # The vehicles near any ego, counted once per cloud for all egos.
+    tids = [
+        tid
+        for tid, o in sorted(objs.items())
+        if o.category in ("vehicle", "truck")
+        and min(np.hypot(o.x - pos[e][0], o.y - pos[e][1]) for e in cavs) <= radius
+    ]
+    boxes = np.array([objs[t].box() for t in tids]).reshape(-1, 7)
+    per_ego = []  # (ego, its vehicles among ``tids``, the agents in range)
+    for ego in cavs:
+        mine = np.array(
+            [
+                tid != ego
+                and np.hypot(objs[tid].x - pos[ego][0], objs[tid].y - pos[ego][1]) <= radius
+                for tid in tids
+            ],
+            bool,
+        ).reshape(-1)
+        near = [a for a in agents if a != ego and np.hypot(*(pos[a] - pos[ego])) <= comm_range]
+        if mine.any():
+            per_ego.append((ego, mine, near))
+    needed = sorted({a for ego, _, near in per_ego for a in (ego, *near)})
+    counts = {
+        a: _points_in_boxes(_world_cloud(scen / str(a) / f"{ts:06d}.pcd", frames[a]), boxes, margin)
+        for a in needed
+    }
+    for ego, mine, near in per_ego:
+        own = counts[ego][mine]
+        other = sum((counts[a][mine] for a in near), np.zeros(int(mine.sum()), np.int64))
+        total += int(mine.sum())
+        hidden += int((own == 0).sum())
+        rescued += int(((own == 0) & (other > 0)).sum())
+    return total, hidden, rescued
+
+
 def occlusion_stats(
     root: str | os.PathLike,
     *,
@@ -82,85 +128,54 @@ def occlusion_stats(
     margin: float = 0.15,
     max_frames: int | None = None,
     progress: bool = False,
+    workers: int = 1,
 ) -> dict[str, float]:
     """Counts, over every CAV ego and key frame under ``root``, the GT vehicles (classes vehicle
     and truck; every agent's labels merged, the ego itself excluded) within ``radius`` m of the
     ego LiDAR: how many have no ego-LiDAR point inside their box (inflated by ``margin`` m) but
     at least one from another agent within ``comm_range`` m.
 
-    ``max_frames`` limits the number of key frames counted in total (over all scenarios);
-    raw (non-key) frames are not counted. ``progress``: a tqdm bar over the key frames.
+    ``max_frames`` limits the number of key frames counted in total (over all scenarios, in
+    order); raw (non-key) frames are not counted. ``progress``: a tqdm bar over the key frames.
+    ``workers``: processes counting frames in parallel (the result does not depend on it; most
+    of the time goes to parsing the frame YAMLs).
 
     Returns ``{"vehicles", "no_ego_points", "seen_by_others_only", "fraction"}`` where
     ``fraction = seen_by_others_only / vehicles``.
     """
     from tqdm import tqdm
 
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: must be a positive int, got {workers!r}")
     root = Path(os.fspath(root))
-    plan = []  # (scenario folder, agents, key-frame timestamps)
+    jobs = []  # one per key frame, in order
     for scen in sorted(p for p in root.glob("*/*") if p.is_dir()):
         agents = sorted(int(a.name) for a in scen.iterdir() if a.is_dir())
         stamps = sorted(
             ts for p in (scen / str(agents[0])).glob("*.yaml") if (ts := int(p.stem)) % 5 == 0
         )
-        plan.append((scen, agents, stamps))
-    n_frames = sum(len(st) for *_, st in plan)
+        jobs += [(scen, agents, ts, radius, comm_range, margin) for ts in stamps]
     if max_frames is not None:
-        n_frames = min(n_frames, max_frames)
+        jobs = jobs[:max_frames]
     total = hidden = rescued = 0
-    bar = tqdm(total=n_frames, desc="occlusion statistic", unit="frame", disable=not progress)
-    frames_done = 0
-    for scen, agents, stamps in plan:
-        if frames_done >= n_frames:
-            break
-        cavs = [a for a in agents if a > 0]
-        for ts in stamps:
-            frames = {a: read_frame(scen / str(a) / f"{ts:06d}.yaml") for a in agents}
-            pos = {a: f.lidar_to_world[:2, 3] for a, f in frames.items()}
-            objs = {}
-            for f in frames.values():
-                objs.update(f.objects)
-            # The vehicles near any ego, counted once per cloud for all egos.
-            tids = [
-                tid
-                for tid, o in sorted(objs.items())
-                if o.category in ("vehicle", "truck")
-                and min(np.hypot(o.x - pos[e][0], o.y - pos[e][1]) for e in cavs) <= radius
-            ]
-            boxes = np.array([objs[t].box() for t in tids]).reshape(-1, 7)
-            per_ego = []  # (ego, its vehicles among ``tids``, the agents in range)
-            for ego in cavs:
-                mine = np.array(
-                    [
-                        tid != ego
-                        and np.hypot(objs[tid].x - pos[ego][0], objs[tid].y - pos[ego][1]) <= radius
-                        for tid in tids
-                    ],
-                    bool,
-                ).reshape(-1)
-                near = [
-                    a for a in agents if a != ego and np.hypot(*(pos[a] - pos[ego])) <= comm_range
-                ]
-                if mine.any():
-                    per_ego.append((ego, mine, near))
-            needed = sorted({a for ego, _, near in per_ego for a in (ego, *near)})
-            counts = {
-                a: _points_in_boxes(
-                    _world_cloud(scen / str(a) / f"{ts:06d}.pcd", frames[a]), boxes, margin
-                )
-                for a in needed
-            }
-            for ego, mine, near in per_ego:
-                own = counts[ego][mine]
-                other = sum((counts[a][mine] for a in near), np.zeros(int(mine.sum()), np.int64))
-                total += int(mine.sum())
-                hidden += int((own == 0).sum())
-                rescued += int(((own == 0) & (other > 0)).sum())
-            frames_done += 1
-            bar.update(1)
-            if frames_done >= n_frames:
-                break
-    bar.close()
+    bar = tqdm(total=len(jobs), desc="occlusion statistic", unit="frame", disable=not progress)
+    with bar:
+        if workers == 1:
+            results = map(_frame_counts, jobs)
+            pool = None
+        else:
+            import multiprocessing as mp
+
+            pool = mp.get_context("spawn").Pool(workers)
+            results = pool.imap(_frame_counts, jobs, chunksize=4)
+        try:
+            for t, h, r in results:
+                total, hidden, rescued = total + t, hidden + h, rescued + r
+                bar.update(1)
+        finally:
+            if pool is not None:
+                pool.close()
+                pool.join()
     return {
         "vehicles": float(total),
         "no_ego_points": float(hidden),
