@@ -38,7 +38,7 @@ from riskmm.data import (  # noqa: E402
     write_frame,
     write_points,
 )
-from riskmm.data.sample import _WorkerInit  # noqa: E402
+from riskmm.data.sample import _keep_freed_memory, _WorkerInit  # noqa: E402
 
 
 def _lidar_rings(rng: np.random.Generator, height: float, points: int) -> np.ndarray:
@@ -245,6 +245,15 @@ def main() -> None:
         ratio = med["build"] / med["read_hold"]
         s0 = ds[0]
         n_points = statistics.median(len(ds[i]["points"]) for i in range(min(n, 5)))
+        # From here on every process keeps freed memory, as make_loader's workers do, so the
+        # worker rows compare like with like.
+        _keep_freed_memory()
+        kept = []
+        for i in range(n):
+            t0 = time.perf_counter()
+            ds[i]
+            kept.append(time.perf_counter() - t0)
+        med["build_kept"] = statistics.median(kept)
         rows = []
         for workers in (0, 1, 2):
             rate = throughput(ds, workers, args.batch, args.passes, collate)
@@ -291,6 +300,9 @@ def main() -> None:
             f"| build / read (held) | {ratio:.2f}x (CPU "
             f"{med['build_cpu'] / med['read_hold_cpu']:.2f}x; against the lower bound "
             f"{med['build'] / med['read_drop']:.2f}x) |",
+            f"| build, the process keeping freed memory (`make_loader`'s workers) | "
+            f"{1e3 * med['build_kept']:.1f} ms ({med['build_kept'] / med['read_hold']:.2f}x "
+            "the held read) |",
         ]
         if old is not None:
             body += [
@@ -316,7 +328,9 @@ def main() -> None:
             "training step runs beside it). The builder is numpy only (no Rust op); a batch is "
             "collated in the worker straight into shared memory (no second copy), and workers "
             "keep freed memory for reuse (glibc `mallopt`, as `make_loader` sets them up). "
-            "Worker start-up and the first batch are excluded. The padded-pillar rows run "
+            "The worker rows all run with freed memory kept (the main process too, for a fair "
+            "baseline). Worker start-up and the first batch are excluded. The padded-pillar "
+            "rows run "
             "today's builder plus `voxelize_batch` + `pillar_point_features` (max 32 points, "
             "32000 pillars per cloud), i.e. what the sample held before issue 8.",
         ]

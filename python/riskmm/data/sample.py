@@ -879,6 +879,10 @@ VEH_KEYS = (
 RASTER_KEYS = ("occupancy", "flow")
 
 
+# The batch is assembled with numpy on views of the tensors: single-threaded and cheap, where
+# torch's intra-op threads made collate several times slower on a busy machine.
+
+
 def _empty(shape: Sequence[int], like: torch.Tensor) -> torch.Tensor:
     """An uninitialised tensor of ``like``'s dtype; inside a DataLoader worker it is allocated in
     shared memory, so sending the batch to the main process does not copy it once more (what
@@ -890,12 +894,15 @@ def _empty(shape: Sequence[int], like: torch.Tensor) -> torch.Tensor:
 
 
 def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:
-    shape = (sum(t.shape[0] for t in tensors), *tensors[0].shape[1:])
-    return torch.cat(tensors, out=_empty(shape, tensors[0]))
+    out = _empty((sum(t.shape[0] for t in tensors), *tensors[0].shape[1:]), tensors[0])
+    np.concatenate([t.numpy() for t in tensors], out=out.numpy())
+    return out
 
 
 def _stack(tensors: list[torch.Tensor]) -> torch.Tensor:
-    return torch.stack(tensors, out=_empty((len(tensors), *tensors[0].shape), tensors[0]))
+    out = _empty((len(tensors), *tensors[0].shape), tensors[0])
+    np.stack([t.numpy() for t in tensors], out=out.numpy())
+    return out
 
 
 def _pad(tensors: list[torch.Tensor], fill: torch.Tensor | None = None):
@@ -903,13 +910,14 @@ def _pad(tensors: list[torch.Tensor], fill: torch.Tensor | None = None):
     n = max(t.shape[0] for t in tensors)
     first = tensors[0]
     out = _empty((len(tensors), n, *first.shape[1:]), first)
+    o = out.numpy()
     if fill is None:
-        out.zero_()
+        o[...] = 0
     else:
-        out.copy_(fill.to(first.dtype).expand_as(out))
+        o[...] = fill.to(first.dtype).numpy()
     mask = torch.zeros((len(tensors), n), dtype=torch.bool)
     for i, t in enumerate(tensors):
-        out[i, : t.shape[0]] = t
+        o[i, : t.shape[0]] = t.numpy()
         mask[i, : t.shape[0]] = True
     return out, mask
 
@@ -948,19 +956,19 @@ def collate(samples: list[dict]) -> dict:
     n_a, th = out["agent_hist_valid"].shape[1:]
     out["points"] = _cat([s["points"] for s in samples])
     out["point_cloud"] = _cat([s["point_cloud"] for s in samples])
-    start = 0
+    start, cloud = 0, out["point_cloud"].numpy()
     for b, s in enumerate(samples):
         n = len(s["point_cloud"])
-        out["point_cloud"][start : start + n] += b * n_a * th
+        cloud[start : start + n] += b * n_a * th
         start += n
     for k in RASTER_KEYS:
         out[k] = _stack([s[k] for s in samples])
     out["map_polylines"] = _cat([s["map_polylines"] for s in samples])
     out["map_polyline_mask"] = _cat([s["map_polyline_mask"] for s in samples])
     out["map_cell_index"] = cells = _stack([s["map_cell_index"] for s in samples])
-    offset = 0
+    offset, c = 0, cells.numpy()
     for b, s in enumerate(samples):
-        cells[b][cells[b] >= 0] += offset
+        c[b][c[b] >= 0] += offset
         offset += s["map_polylines"].shape[0]
     return out
 
