@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import resource
 import shutil
 import statistics
 import sys
@@ -200,23 +201,34 @@ def per_sample_times(ds, n: int) -> dict[str, list[float]]:
     return out
 
 
-def throughput(ds, workers: int, batch: int, passes: int, collate_fn) -> float:
-    """Samples per second over ``passes`` epochs, worker start-up and the first batch excluded."""
+def _cpu(who) -> float:
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
+
+
+def throughput(ds, workers: int, batch: int, passes: int, collate_fn) -> tuple[float, float]:
+    """Samples per second over ``passes`` epochs (worker start-up and the first batch
+    excluded), and CPU seconds per sample of all processes together (main and workers, start-up
+    included: a machine-independent view of the cost when other jobs hold the cores)."""
     kw = {}
     if workers:  # as make_loader sets them up
         kw = dict(persistent_workers=True, multiprocessing_context="fork")
         kw["worker_init_fn"] = _WorkerInit(None)
+    cpu0 = _cpu(resource.RUSAGE_SELF) + _cpu(resource.RUSAGE_CHILDREN)
     loader = DataLoader(ds, batch_size=batch, num_workers=workers, collate_fn=collate_fn, **kw)
     it = iter(loader)
-    next(it)
+    first = len(next(it)["index"])
     n = 0
     t0 = time.perf_counter()
     for p in range(passes):
         for b in it if p == 0 else loader:
             n += len(b["index"])
     secs = time.perf_counter() - t0
+    if workers:
+        it._shutdown_workers()  # joined, so their CPU time is counted in RUSAGE_CHILDREN
     del it, loader
-    return n / secs
+    cpu = _cpu(resource.RUSAGE_SELF) + _cpu(resource.RUSAGE_CHILDREN) - cpu0
+    return n / secs, cpu / (n + first)
 
 
 def main() -> None:
@@ -225,7 +237,8 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=1)
     ap.add_argument("--points", type=int, default=30000, help="points per cloud (fixture)")
     ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--passes", type=int, default=1, help="epochs per throughput run")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved throughput runs")
     ap.add_argument("--no-padded", action="store_true", help="skip the old padded-pillar path")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="riskmm_bench_data_"))
@@ -254,11 +267,16 @@ def main() -> None:
             ds[i]
             kept.append(time.perf_counter() - t0)
         med["build_kept"] = statistics.median(kept)
-        rows = []
-        for workers in (0, 1, 2):
-            rate = throughput(ds, workers, args.batch, args.passes, collate)
-            rows.append(("points (today)", workers, rate))
-            print(f"num_workers={workers}: {rate:.1f} samples/s")
+        # Repeated and interleaved (0, 1, 2, 0, 1, 2, ...), so that every set-up sees the same
+        # mix of the machine's other load; the table gives medians, the ratios their range.
+        runs: dict[tuple[str, int], list[tuple[float, float]]] = {}
+        for rep in range(args.repeats):
+            for workers in (0, 1, 2):
+                rate, cpu = throughput(ds, workers, args.batch, args.passes, collate)
+                runs.setdefault(("points (today)", workers), []).append((rate, cpu))
+                print(
+                    f"[{rep}] num_workers={workers}: {rate:.1f} samples/s, {1e3 * cpu:.0f} ms CPU"
+                )
         old = None
         if not args.no_padded:
             pp = PaddedPillars(ds)
@@ -271,12 +289,19 @@ def main() -> None:
                 size_old.append(nbytes(s))
             old = (statistics.median(t_old), statistics.median(size_old))
             for workers in (0, 2):
-                rate = throughput(pp, workers, args.batch, args.passes, collate_pillars)
-                rows.append(("padded pillars (before)", workers, rate))
+                rate, cpu = throughput(pp, workers, args.batch, args.passes, collate_pillars)
+                runs.setdefault(("padded pillars (before)", workers), []).append((rate, cpu))
                 print(f"padded pillars, num_workers={workers}: {rate:.1f} samples/s")
         mb = med["bytes"] / 1e6
         cmd = "PYTHONPATH=python python benches/data.py " + " ".join(sys.argv[1:])
-        base = {w: r for kind, w, r in rows if kind == "points (today)"}
+        # Per repetition, the rate relative to that repetition's 0-worker run.
+        rel = {
+            key: [r / runs[(key[0], 0)][i][0] for i, (r, _) in enumerate(v)]
+            for key, v in runs.items()
+        }
+        today = {w: rel[("points (today)", w)] for w in (0, 1, 2)}
+        base = {w: statistics.median(v) for w, v in today.items()}
+        span = (min(today[2]), max(today[2]))
         ms = lambda k: f"{1e3 * med[k]:.1f} ms (CPU {1e3 * med[k + '_cpu']:.1f} ms)"  # noqa: E731
         body = [
             "## data: sample builder",
@@ -288,7 +313,7 @@ def main() -> None:
             f"default `SampleConfig` ({len(s0['agent_ids'])} agents x 5 history clouds, "
             f"~{n_points / 1e3:.0f}k points per sample inside the voxel grid, 176x100 "
             f"occupancy/flow, map 88x50x5 cells); batch {args.batch}, collate included, "
-            f"{args.passes} passes.",
+            f"{args.passes} pass(es) per throughput run.",
             "",
             "| per sample (median over the samples) | value |",
             "|---|---:|",
@@ -312,27 +337,35 @@ def main() -> None:
             ]
         body += [
             "",
-            "| sample format | num_workers | samples/s | vs 0 workers |",
-            "|---|---:|---:|---:|",
+            "| sample format | num_workers | samples/s | vs 0 workers | CPU ms / sample, all "
+            "processes |",
+            "|---|---:|---:|---:|---:|",
         ]
-        ref = {}
-        for kind, w, r in rows:
-            ref.setdefault(kind, r)
-            body.append(f"| {kind} | {w} | {r:.1f} | {r / ref[kind]:.2f}x |")
+        for (kind, w), v in runs.items():
+            rate = statistics.median(r for r, _ in v)
+            cpu = statistics.median(c for _, c in v)
+            lo, hi = min(rel[(kind, w)]), max(rel[(kind, w)])
+            ratio_txt = f"{statistics.median(rel[(kind, w)]):.2f}x"
+            if len(v) > 1 and w:
+                ratio_txt += f" ({lo:.2f} - {hi:.2f})"
+            body.append(f"| {kind} | {w} | {rate:.1f} | {ratio_txt} | {1e3 * cpu:.0f} |")
         body += [
             "",
             f"Goals (issue 8): <= 25 MB per sample (got {mb:.1f} MB); build <= 5x the read of "
             f"its clouds (got {ratio:.2f}x wall against the held read); DataLoader workers that "
-            f"speed up (2 workers: {base[2] / base[0]:.2f}x, 1 worker: {base[1] / base[0]:.2f}x; "
-            "with 1 worker the main process only receives batches, so its gain shows when the "
-            "training step runs beside it). The builder is numpy only (no Rust op); a batch is "
-            "collated in the worker straight into shared memory (no second copy), and workers "
-            "keep freed memory for reuse (glibc `mallopt`, as `make_loader` sets them up). "
-            "The worker rows all run with freed memory kept (the main process too, for a fair "
-            "baseline). Worker start-up and the first batch are excluded. The padded-pillar "
-            "rows run "
-            "today's builder plus `voxelize_batch` + `pillar_point_features` (max 32 points, "
-            "32000 pillars per cloud), i.e. what the sample held before issue 8.",
+            f"speed up (2 workers: {base[2]:.2f}x, range {span[0]:.2f} - {span[1]:.2f}x over "
+            f"{args.repeats} interleaved repetitions; 1 worker: {base[1]:.2f}x; here, with the "
+            f"load average at {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the end of "
+            "the run: extra processes only speed up where cores are free; the last "
+            "column shows what a sample costs in each set-up, so with free cores the rate scales "
+            "by about workers x (CPU per sample at 0 workers / CPU per sample with workers)). "
+            "The builder is numpy only (no Rust op); a batch is collated (numpy, one thread) in "
+            "the worker straight into shared memory (no second copy), and workers keep freed "
+            "memory for reuse (glibc `mallopt`, as `make_loader` sets them up; in this run the "
+            "main process too, so every row has the same allocator). Worker start-up and the "
+            "first batch are excluded from samples/s. The padded-pillar rows run today's builder "
+            "plus `voxelize_batch` + `pillar_point_features` (max 32 points, 32000 pillars per "
+            "cloud), i.e. what the sample held before issue 8.",
         ]
         write_section("data", "\n".join(body))
     finally:
