@@ -1,0 +1,57 @@
+"""Warping shared features into the ego frame (paper Sec. III-A "V2X metadata sharing"; DESIGN §6).
+
+``warp_to_ego(features, agent_to_ego, grid)``: every agent's BEV feature lies on ``grid`` in its
+own frame (cell (i, j) centred at ``(x_min + (j+½)·res, y_min + (i+½)·res)``); the output puts
+the value at agent a's cell centre p at the ego-frame point ``agent_to_ego[a]·p`` (z = 0 plane),
+i.e. ego cell q samples the agent's feature at ``agent_to_ego[a]⁻¹·q``, bilinearly, zeros outside
+(``torch.nn.functional.grid_sample``, ``align_corners=False``, so normalised ±1 are the grid's
+outer edges and cell centres map to cell centres). Pose noise and delay reach the model only
+through these poses and the stale frames the data gives.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from riskmm.data.raster import BevGrid
+
+
+def ego_to_agent_affine(agent_to_ego: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+    """``[..., 2, 3]`` affine in grid_sample's normalised coordinates mapping an ego-grid point to
+    the agent-grid point it samples (float64 maths, returned as float32)."""
+    inv = torch.linalg.inv(agent_to_ego.double())  # ego -> agent
+    rot, trans = inv[..., :2, :2], inv[..., :2, 3]  # planar part, z = 0
+    # Metric (x, y) = S⁻¹ (n − o): normalised n = S·x + o with S = diag(2/Wr, 2/Hr).
+    sx = 2.0 / (grid.x_max - grid.x_min)
+    sy = 2.0 / (grid.y_max - grid.y_min)
+    s = torch.tensor([sx, sy], dtype=torch.float64, device=agent_to_ego.device)
+    o = torch.tensor(
+        [-1.0 - sx * grid.x_min, -1.0 - sy * grid.y_min],
+        dtype=torch.float64,
+        device=agent_to_ego.device,
+    )
+    # n_a = S (R S⁻¹ (n_e − o) + t) + o = A n_e + c
+    a = s[:, None] * rot / s[None, :]
+    c = s * trans + o - (a @ o[:, None]).squeeze(-1)
+    return torch.cat([a, c[..., None]], -1).float()
+
+
+def warp_to_ego(features: torch.Tensor, agent_to_ego: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+    """``features [B, A, C, H, W]`` (each agent's frame) → ``[B, A, C, H, W]`` in the ego frame.
+
+    Args:
+        features: BEV features on ``grid`` (H = grid.height rows along y, W = grid.width along x).
+        agent_to_ego: ``[B, A, 4, 4]`` agent frame → ego frame (m).
+        grid: the BEV grid of the features (the same extent in every agent's frame).
+    """
+    b, a, c, h, w = features.shape
+    if (h, w) != grid.shape:
+        raise ValueError(f"features: grid is {grid.shape} (H, W), features have {(h, w)}")
+    if agent_to_ego.shape != (b, a, 4, 4):
+        raise ValueError(f"agent_to_ego: expected {(b, a, 4, 4)}, got {tuple(agent_to_ego.shape)}")
+    theta = ego_to_agent_affine(agent_to_ego, grid).to(features.dtype).reshape(b * a, 2, 3)
+    flat = features.reshape(b * a, c, h, w)
+    sample_at = F.affine_grid(theta, [b * a, c, h, w], align_corners=False)
+    out = F.grid_sample(flat, sample_at, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.view(b, a, c, h, w)

@@ -1,0 +1,320 @@
+"""riskmm.models, scenario awareness (paper Sec. III-A): shapes of every stage on tiny inputs,
+the fusion contract (order of non-ego agents, masked agents), the warp against known poses,
+PillarVFE's scatter-max against a loop, the bit count, and RiskMM end to end on a toy batch."""
+
+import math
+
+import pytest
+import torch
+
+from riskmm.config import load_config
+from riskmm.data import toy_batch
+from riskmm.data.raster import BevGrid
+from riskmm.models import (
+    BEVBackbone,
+    Compression,
+    MapEncoder,
+    PillarVFE,
+    RiskMM,
+    TemporalFusion,
+    build_fusion,
+    warp_to_ego,
+)
+from riskmm.models.pillars import dynamic_pillars, point_features
+
+FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
+
+# A small scene: 32 x 16 m evaluation range, 0.8 m pillars, 1.6 m fusion grid (10 x 20 cells).
+TINY = [
+    "data.eval_range=[-16, -8, 16, 8]",
+    "data.pc_range=[-16, -8, -8, 16, 8, 4]",
+    "model.channels=16",
+    "model.pfn_channels=16",
+    "model.backbone_layers=[1, 1]",
+    "model.backbone_strides=[2, 2]",
+    "model.backbone_channels=[16, 32]",
+    "model.upsample_strides=[1, 2]",
+    "model.upsample_channels=[16, 16]",
+    "model.temporal_heads=2",
+    "model.fusion_heads=2",
+    "model.map_channels=16",
+    "model.map_heads=2",
+    "model.risk_heads=2",
+    "model.cost_hidden=16",
+]
+
+
+def tiny_config(*overrides):
+    return load_config("demo", [*TINY, *overrides])
+
+
+def test_pillar_vfe_canvas_shape_and_active_clouds():
+    vfe = PillarVFE(8, voxel_size=(0.8, 0.8, 12.0), pc_range=(-16, -8, -8, 16, 8, 4))
+    assert vfe.grid_shape == (20, 40)
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(300, 4, generator=g) * torch.tensor([32, 16, 4, 1]) - torch.tensor(
+        [16, 8, 2, 0]
+    )
+    cloud = torch.randint(0, 4, (300,), generator=g)
+    active = torch.tensor([True, False, True, True])
+    canvas, clouds = vfe(pts, cloud, active)
+    assert canvas.shape == (3, 8, 20, 40) and clouds.tolist() == [0, 2, 3]
+
+
+def test_pillar_scatter_max_equals_a_loop():
+    """Canvas = per-pillar max over its points of ReLU(BN(Linear(10 features))), by brute force."""
+    torch.manual_seed(1)
+    vs, pr = (1.0, 1.0, 6.0), (-4.0, -3.0, -3.0, 4.0, 3.0, 3.0)
+    vfe = PillarVFE(5, voxel_size=vs, pc_range=pr).eval()
+    with torch.no_grad():
+        vfe.norm.running_mean.uniform_(-0.5, 0.5)
+        vfe.norm.running_var.uniform_(0.5, 2.0)
+        vfe.norm.weight.uniform_(0.5, 1.5)
+        vfe.norm.bias.uniform_(-0.2, 0.2)
+    n = 200
+    pts = torch.rand(n, 4) * torch.tensor([10.0, 8.0, 7.0, 1.0]) - torch.tensor([5, 4, 3.5, 0])
+    pts[3, 0] = float("nan")  # dropped
+    cloud = torch.randint(0, 2, (n,))
+    with torch.no_grad():
+        canvas, _ = vfe(pts, cloud, torch.tensor([True, True]))
+    want = torch.zeros(2, 5, 6, 8)
+    groups: dict = {}
+    for i in range(n):
+        p = pts[i]
+        if not torch.isfinite(p).all():
+            continue
+        col, row = math.floor(float(p[0]) + 4.0), math.floor(float(p[1]) + 3.0)
+        if not (0 <= col < 8 and 0 <= row < 6 and -3.0 <= float(p[2]) < 3.0):
+            continue
+        groups.setdefault((int(cloud[i]), row, col), []).append(i)
+    for (c, row, col), idx in groups.items():
+        sel = pts[idx]
+        xyz = sel[:, :3]
+        centre = torch.tensor([col - 4.0 + 0.5, row - 3.0 + 0.5, 0.0])
+        f = torch.cat([sel, xyz - xyz.mean(0), xyz - centre], 1)
+        with torch.no_grad():
+            x = torch.relu(vfe.norm(vfe.linear(f)))
+        want[c, :, row, col] = x.max(0).values
+    assert len(groups) > 30
+    torch.testing.assert_close(canvas, want, rtol=1e-5, atol=1e-6)
+
+
+def test_dynamic_pillars_and_point_features():
+    pts = torch.tensor([[0.5, 0.5, 0.0, 0.1], [0.7, 0.1, 1.0, 0.2], [9.0, 0.0, 0.0, 0.0]])
+    coords, pv = dynamic_pillars(
+        pts, torch.tensor([1, 1, 0]), 2, voxel_size=(1, 1, 4), pc_range=(-2, -2, -2, 2, 2, 2)
+    )
+    assert pv.tolist() == [0, 0, -1] and coords.tolist() == [[1, 0, 2, 2]]
+    f = point_features(
+        pts[:2], pv[:2], coords, voxel_size=(1, 1, 4), pc_range=(-2, -2, -2, 2, 2, 2)
+    )
+    torch.testing.assert_close(f[0, 4:7], torch.tensor([-0.1, 0.2, -0.5]))
+    torch.testing.assert_close(f[1, 7:], torch.tensor([0.2, -0.4, 1.0]))
+
+
+def test_backbone_output_stride_and_shape():
+    bb = BEVBackbone(
+        8,
+        12,
+        layers=(1, 1, 1),
+        strides=(2, 2, 2),
+        channels=(8, 16, 16),
+        upsample_strides=(1, 2, 4),
+        upsample_channels=(8, 8, 8),
+        out_stride=2,
+    )
+    assert bb(torch.randn(3, 8, 20, 44)).shape == (3, 12, 10, 22)
+    with pytest.raises(ValueError, match="backbone_out_stride"):
+        BEVBackbone(8, 8, layers=(1,), strides=(2,), channels=(8,), upsample_strides=(1,),
+                    upsample_channels=(8,), out_stride=1)  # fmt: skip
+
+
+@pytest.mark.parametrize("downsample", [1, 2])
+def test_temporal_fusion_shape_and_masked_frames(downsample):
+    torch.manual_seed(0)
+    tf = TemporalFusion(8, heads=2, downsample=downsample)
+    f = torch.randn(2, 3, 3, 8, 5, 7)
+    valid = torch.ones(2, 3, 3, dtype=torch.bool)
+    valid[0, 1, 2] = False
+    age = torch.rand(2, 3, 3)
+    mask = torch.tensor([[True, True, True], [True, True, False]])
+    out = tf(f, valid, age, mask)
+    assert out.shape == (2, 3, 8, 5, 7)
+    assert (out[1, 2] == 0).all()  # a padded agent
+    g = f.clone()
+    g[0, 1, 2] = 1e3  # a missing frame's content does not matter
+    torch.testing.assert_close(tf(g, valid, age, mask)[0, 1], out[0, 1])
+
+
+def test_compression_shape_and_bits_exact():
+    comp = Compression(16, ratio=4, share_dtype="float16")
+    mask = torch.tensor([[True, True, True], [True, False, False]])
+    out, bits = comp(torch.randn(2, 3, 16, 5, 6), mask)
+    assert out.shape == (2, 3, 16, 5, 6)
+    per = 4 * 5 * 6 * 16  # C/r channels x H x W x 16 bits
+    assert bits.tolist() == [[0.0, per, per], [0.0, 0.0, 0.0]]
+    assert Compression(16, 2, "float32").bits(mask, 50, 88)[0, 1].item() == 8 * 50 * 88 * 32
+
+
+def test_compression_ego_passes_through():
+    comp = Compression(8, 2)
+    f = torch.randn(1, 2, 8, 4, 4)
+    out, _ = comp(f, torch.tensor([[True, True]]))
+    assert torch.equal(out[:, 0], f[:, 0])
+
+
+def _pose(x, y, yaw):
+    t = torch.eye(4)
+    c, s = math.cos(yaw), math.sin(yaw)
+    t[:2, :2] = torch.tensor([[c, -s], [s, c]])
+    t[:2, 3] = torch.tensor([x, y])
+    return t
+
+
+def _cell(grid, x, y):
+    return int((y - grid.y_min) // grid.resolution), int((x - grid.x_min) // grid.resolution)
+
+
+@pytest.mark.parametrize(
+    "pose, p, q",
+    [
+        ((2.0, -1.0, 0.0), (2.5, 1.5), (4.5, 0.5)),  # translation by whole cells
+        ((0.0, 0.0, math.pi / 2), (2.5, 1.5), (-1.5, 2.5)),  # 90° about the origin
+        ((1.0, 2.0, math.pi / 2), (-3.5, 0.5), (0.5, -1.5)),  # both
+    ],
+)
+def test_warp_moves_a_blob_where_the_pose_puts_it(pose, p, q):
+    grid = BevGrid(-8.0, -4.0, 8.0, 4.0, 1.0)
+    f = torch.zeros(1, 2, 3, *grid.shape)
+    i, j = _cell(grid, *p)
+    f[0, 1, :, i, j] = torch.tensor([1.0, 2.0, 3.0])
+    f[0, 0, 0, 0, 0] = 5.0
+    t = torch.stack([torch.eye(4), _pose(*pose)])[None]
+    out = warp_to_ego(f, t, grid)
+    qi, qj = _cell(grid, *q)
+    torch.testing.assert_close(out[0, 1, :, qi, qj], torch.tensor([1.0, 2.0, 3.0]))
+    assert out[0, 1].abs().sum().item() == pytest.approx(6.0, abs=1e-4)
+    torch.testing.assert_close(out[0, 0], f[0, 0])  # the ego stays put
+
+
+def test_warp_half_cell_shift_is_bilinear_and_zero_outside():
+    grid = BevGrid(-4.0, -2.0, 4.0, 2.0, 1.0)
+    f = torch.ones(1, 1, 1, *grid.shape)
+    out = warp_to_ego(f, _pose(0.5, 0.0, 0.0)[None, None], grid)
+    torch.testing.assert_close(out[0, 0, 0, :, 0], torch.full((4,), 0.5))  # half from outside
+    torch.testing.assert_close(out[0, 0, 0, :, 1:], torch.ones(4, 7))
+
+
+def _fusion_inputs(seed=0, b=2, a=4, c=8, h=5, w=6):
+    g = torch.Generator().manual_seed(seed)
+    f = torch.randn(b, a, c, h, w, generator=g)
+    mask = torch.tensor([[True, True, True, False], [True, False, True, True]])
+    cav = torch.tensor([[True, True, False, False], [True, False, False, True]])
+    age = torch.rand(b, a, generator=g)
+    return f, mask, cav, age
+
+
+@pytest.mark.parametrize("kind", FUSION_KINDS)
+def test_fusion_shape_order_invariance_and_masked_agents(kind):
+    torch.manual_seed(0)
+    fusion = build_fusion(kind, 8, heads=2)
+    f, mask, cav, age = _fusion_inputs()
+    out = fusion(f, mask, cav, age)
+    assert out.shape == (2, 8, 5, 6) and torch.isfinite(out).all()
+    perm = torch.tensor([0, 3, 1, 2])
+    torch.testing.assert_close(
+        fusion(f[:, perm], mask[:, perm], cav[:, perm], age[:, perm]), out, rtol=1e-5, atol=1e-5
+    )
+    g, a2, c2 = f.clone(), age.clone(), cav.clone()
+    g[~mask] = float("nan")
+    a2[~mask] = 1e6
+    c2[~mask] = ~c2[~mask]
+    torch.testing.assert_close(fusion(g, mask, c2, a2), out)
+    if kind == "none":
+        h = f.clone()
+        h[:, 1:] = torch.randn_like(h[:, 1:])
+        torch.testing.assert_close(fusion(h, mask, cav, age), f[:, 0])
+    else:  # cooperation: another present agent's feature changes the result
+        h = f.clone()
+        h[0, 1] += 3.0
+        assert not torch.allclose(fusion(h, mask, cav, age)[0], out[0])
+
+
+def test_fcooper_is_the_max_over_present_agents():
+    f, mask, cav, age = _fusion_inputs()
+    out = build_fusion("fcooper", 8)(f, mask, cav, age)
+    torch.testing.assert_close(out[0], f[0, :3].amax(0))
+    torch.testing.assert_close(out[1], f[1, [0, 2, 3]].amax(0))
+
+
+def test_build_fusion_refuses_unknown():
+    with pytest.raises(ValueError, match="kind"):
+        build_fusion("late", 8)
+    with pytest.raises(ValueError, match="hedas"):
+        build_fusion("riskmm", 8, hedas=2)
+
+
+def test_map_encoder_shape_and_empty_cells_keep_f_s():
+    grid, mgrid = BevGrid(-8, -4, 8, 4, 1.0), BevGrid(-8, -4, 8, 4, 2.0)
+    enc = MapEncoder(8, 6, 2, grid, mgrid)
+    torch.manual_seed(0)
+    f_s = torch.randn(2, 8, 8, 16)
+    lines = torch.randn(5, 4, 8)
+    lmask = torch.ones(5, 4, dtype=torch.bool)
+    lmask[2, 3] = False
+    idx = torch.randint(-1, 5, (2, 4, 8, 3))
+    idx[0, 0, 0] = -1  # map cell (0, 0) -> feature cells (0..1, 0..1)
+    out = enc(f_s, lines, lmask, idx)
+    assert out.shape == (2, 8, 8, 16)
+    torch.testing.assert_close(out[0, :, :2, :2], f_s[0, :, :2, :2])
+    has = idx.ge(0).any(-1).repeat_interleave(2, 1).repeat_interleave(2, 2)  # [B, H, W]
+    changed = (out - f_s).abs().sum(1) > 0
+    assert torch.equal(changed, has)
+    # A masked-out waypoint's values do not matter.
+    lines2 = lines.clone()
+    lines2[2, 3] = 1e3
+    torch.testing.assert_close(enc(f_s, lines2, lmask, idx), out)
+
+
+@pytest.mark.parametrize("kind", FUSION_KINDS)
+def test_riskmm_forward_loss_on_toy_batch(kind):
+    cfg = tiny_config(f"model.fusion={kind}")
+    torch.manual_seed(0)
+    model = RiskMM(cfg.model, cfg.data)
+    batch = toy_batch(cfg.data, batch_size=2, agents=3, boxes=4, points_per_box=20,
+                      ground_points=100)  # fmt: skip
+    out = model(batch, stage=1)
+    h, w = cfg.data.bev_grid().shape
+    assert out["features"].shape == (2, cfg.model.channels, h, w)
+    assert torch.isfinite(out["features"]).all()
+    per = cfg.model.channels // cfg.model.compression_ratio * h * w * 16
+    assert out["bits"].tolist() == [[0.0, per, per], [0.0, per, 0.0]]
+    losses = model.loss(out, batch)
+    assert "total" in losses and torch.isfinite(losses["total"])
+    (out["features"].square().mean() + losses["total"]).backward()
+    grad = model.pillars.linear.weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+
+
+def test_riskmm_has_the_design_submodules_and_checks_grids():
+    cfg = tiny_config()
+    model = RiskMM(cfg)
+    for name in (
+        "pillars",
+        "backbone",
+        "temporal_fusion",
+        "compression",
+        "fusion",
+        "map_encoder",
+        "detection_head",
+        "prediction_head",
+        "occupancy_head",
+        "flow_head",
+        "risk_map",
+        "cost_map",
+        "planner",
+    ):
+        assert hasattr(model, name)
+    bad = tiny_config("data.pc_range=[-20, -8, -8, 20, 8, 4]")
+    with pytest.raises(ValueError, match="pc_range"):
+        RiskMM(bad.model, bad.data)
