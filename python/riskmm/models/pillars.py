@@ -125,7 +125,8 @@ class PillarVFE(nn.Module):
 
     ``forward(points [N, 4], point_cloud [N], active [n_clouds] bool) -> (canvas [n_active, C,
     H_p, W_p], clouds [n_active] int64)``: ``canvas[i]`` is cloud ``clouds[i]``'s BEV feature
-    (zeros where it has no point), ``H_p × W_p`` = ``ops.grid_size``'s (y, x) cells.
+    (zeros where it has no point; channels_last memory layout), ``H_p × W_p`` =
+    ``ops.grid_size``'s (y, x) cells.
     """
 
     def __init__(
@@ -164,6 +165,8 @@ class PillarVFE(nn.Module):
             0, pv[:, None].expand(-1, c), x, reduce="amax", include_self=False
         )  # [M, C]
         h, w = self.grid_shape
-        canvas = x.new_zeros(clouds.numel(), c, h * w)
-        canvas[coords[:, 0], :, coords[:, 2] * w + coords[:, 3]] = pillar
-        return canvas.view(clouds.numel(), c, h, w), clouds
+        # Built as [n, H, W, C] (a pillar's C values are contiguous: cheap to scatter) and
+        # returned as its [n, C, H, W] view in channels_last layout, which the convs prefer.
+        canvas = x.new_zeros(clouds.numel(), h * w, c)
+        canvas[coords[:, 0], coords[:, 2] * w + coords[:, 3]] = pillar
+        return canvas.view(clouds.numel(), h, w, c).permute(0, 3, 1, 2), clouds

@@ -159,8 +159,9 @@ class RiskMM(nn.Module):
         # LiDAR feature extraction, per agent and history frame (active clouds only).
         active = (agent_mask[..., None] & hist_valid).reshape(-1)  # [B·A·T_h]
         canvas, clouds = self.pillars(batch["points"], batch["point_cloud"], active)
-        f = self.backbone(canvas)  # [n_active, C, H, W]
-        f_l = f.new_zeros(b * a * t, c, h, w).index_copy(0, clouds, f).view(b, a, t, c, h, w)
+        f = self.backbone(canvas).permute(0, 2, 3, 1)  # [n_active, H, W, C] (channels_last)
+        f_l = f.new_zeros(b * a * t, h, w, c).index_copy(0, clouds, f)
+        f_l = f_l.view(b, a, t, h, w, c).permute(0, 1, 2, 5, 3, 4)  # [B, A, T_h, C, H, W]
         # Temporal fusion (Eq. 1), compression and sharing, warp, multi-agent fusion (Eq. 2).
         f_t = self.temporal_fusion(f_l, hist_valid, time_offset, agent_mask)  # [B, A, C, H, W]
         shared, bits = self.compression(f_t, agent_mask)

@@ -34,7 +34,8 @@ def timestamp_features(age: torch.Tensor, n_freq: int = 4, period: float = 4.0) 
 
 class TemporalFusion(nn.Module):
     """Eq. 1 per agent: ``forward(F_l [B, A, T, C, H, W], hist_valid [B, A, T] bool, time_offset
-    [B, A, T] s, agent_mask [B, A] bool | None) -> F_t [B, A, C, H, W]``.
+    [B, A, T] s, agent_mask [B, A] bool | None) -> F_t [B, A, C, H, W]`` (a channels_last view:
+    memory is [B, A, H, W, C], as the tokens are).
 
     Args:
         channels: C.
@@ -69,18 +70,20 @@ class TemporalFusion(nn.Module):
         if agent_mask is not None:
             valid = valid & agent_mask.bool()[..., None]
         rows = valid.any(-1).reshape(-1).nonzero().squeeze(1)  # agents with some frame
-        out = features.new_zeros(b * a, c, h, w)
+        # Channels last throughout ([.., H, W, C] tensors; free views if F_l is stored so).
+        out = features.new_zeros(b * a, h, w, c)
         if rows.numel() == 0:
-            return out.view(b, a, c, h, w)
-        x = features.reshape(b * a, t, c, h, w)[rows]  # [n, T, C, H, W]
+            return out.view(b, a, h, w, c).permute(0, 1, 4, 2, 3)
+        x = features.permute(0, 1, 2, 4, 5, 3).reshape(b * a, t, h, w, c)[rows]  # [n,T,H,W,C]
         n = rows.numel()
         mask = valid.reshape(b * a, t)[rows]  # [n, T]
-        latest = x[:, 0]  # [n, C, H, W]
+        latest = x[:, 0]  # [n, H, W, C]
         if self.downsample > 1:
             d = self.downsample
-            x = F.avg_pool2d(x.flatten(0, 1), d, ceil_mode=True).unflatten(0, (n, t))
-        hs, ws = x.shape[-2:]
-        tokens = x.permute(0, 3, 4, 1, 2)  # [n, H', W', T, C]
+            pooled = F.avg_pool2d(x.flatten(0, 1).permute(0, 3, 1, 2), d, ceil_mode=True)
+            x = pooled.permute(0, 2, 3, 1).unflatten(0, (n, t))
+        hs, ws = x.shape[2:4]
+        tokens = x.permute(0, 2, 3, 1, 4)  # [n, H', W', T, C]
         emb = self.time_embed(timestamp_features(time_offset.reshape(b * a, t)[rows]))  # [n,T,C]
         tokens = self.token_mlp(tokens + emb[:, None, None])  # F_l' [n, H', W', T, C]
         nh, dh = self.heads, c // self.heads
@@ -90,8 +93,8 @@ class TemporalFusion(nn.Module):
         score = score.masked_fill(~mask[:, None, None, None, :], float("-inf"))
         attn = torch.softmax(score, -1)
         y = self.out(torch.einsum("nyxht,nyxthd->nyxhd", attn, v).flatten(-2))  # [n, H', W', C]
-        y = y.permute(0, 3, 1, 2)  # [n, C, H', W']
         if (hs, ws) != (h, w):
-            y = F.interpolate(y, scale_factor=self.downsample, mode="bilinear")[..., :h, :w]
+            y = F.interpolate(y.permute(0, 3, 1, 2), scale_factor=self.downsample, mode="bilinear")
+            y = y[..., :h, :w].permute(0, 2, 3, 1)
         out = out.index_copy(0, rows, latest + y)
-        return out.view(b, a, c, h, w)
+        return out.view(b, a, h, w, c).permute(0, 1, 4, 2, 3)  # [B, A, C, H, W]
