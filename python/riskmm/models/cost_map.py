@@ -1,0 +1,114 @@
+"""The planner's cost map (paper Sec. III-C): an MLP decodes each vehicle's risk feature F_r into
+Z [N, T, 14], the weights of its MPC at every control step (Eq. 9; ``riskmm.ops.mpc_solve``).
+
+Per step k the 14 numbers are, in order:
+
+* ``Z[..., 0:4]`` -> ``Q_k = diag(softplus(z) + q_floor)`` over the state ``[s, v, l, φ]``
+  (m, m/s, m, rad): Q ⪰ 0 for any input.
+* ``Z[..., 4:8]`` -> ``R_k = M Mᵀ + r_floor·I`` over the control ``[a, δ]`` (m/s², rad), with
+  ``M = [[z4, z5], [z6, z7]]`` squashed elementwise by ``m·tanh(z / m)`` (``m = M_MAX``). Every
+  symmetric R with ``r_floor·I ⪯ R`` and bounded entries is reached (M Mᵀ covers the PSD
+  matrices), and ``λ_min(R) ≥ r_floor`` for ANY input, ±inf included; the squash bounds
+  ``λ_max(R) ≤ 2·M_MAX² + r_floor``, so the float32 rounding of the entries (≈ 1e-5) stays far
+  below the smallest allowed eigenvalue (r_floor ≥ 1e-3 in the shipped configs): R stays
+  numerically positive definite too, not only in exact arithmetic.
+* ``Z[..., 8:12]`` -> ``g_k`` (state, linear), ``Z[..., 12:14]`` -> ``h_k`` (control, linear),
+  unsquashed.
+
+Initialisation: the last layer starts small (weights × INIT_GAIN) around a bias that gives a
+nearly free problem (Q ≈ diag(1e-4, 1e-3, 0.1, 0.1), R ≈ diag(1, 4), g = h = 0). Its optimum
+keeps the controls near 0, i.e. the untrained planner extrapolates each vehicle's current speed and
+heading (constant velocity) with a weak pull to its lane (l, φ → 0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+M_MAX = 10.0  # bound on |M_ij| of R = M Mᵀ + r_floor·I (so λ_max(R) ≤ 200 + r_floor)
+INIT_GAIN = 0.01
+N_PARAMS = 14  # 4 Q diagonal, 4 R, 4 g, 2 h (paper: M = 14)
+
+
+def _softplus_inv(y: float) -> float:
+    return y + math.log(-math.expm1(-y))
+
+
+# Initial bias of one step's 14 parameters (module docstring).
+_INIT_Q = (1e-4, 1e-3, 0.1, 0.1)  # s, v, l, φ
+_INIT_M = (1.0, 0.0, 0.0, 2.0)  # R = M Mᵀ ≈ diag(1, 4)
+
+
+def q_from_params(z: torch.Tensor, q_floor: float = 0.0) -> torch.Tensor:
+    """``z [..., 4] -> Q [..., 4, 4]`` diagonal, ``softplus(z) + q_floor``."""
+    return torch.diag_embed(nn.functional.softplus(z) + q_floor)
+
+
+def r_from_params(z: torch.Tensor, r_floor: float) -> torch.Tensor:
+    """``z [..., 4] -> R [..., 2, 2] = M Mᵀ + r_floor·I``, ``M = M_MAX·tanh(z / M_MAX)`` as 2×2
+    (row-major). Symmetric positive definite with ``λ_min ≥ r_floor`` for any input."""
+    m = (M_MAX * torch.tanh(z / M_MAX)).unflatten(-1, (2, 2))
+    eye = torch.eye(2, dtype=z.dtype, device=z.device)
+    r = m @ m.transpose(-1, -2) + r_floor * eye
+    return 0.5 * (r + r.transpose(-1, -2))  # exactly symmetric after rounding
+
+
+class CostMap(nn.Module):
+    """MLP ``F_r [N, C] -> Z [N, T, 14]`` and the MPC weights (module docstring).
+
+    Args:
+        channels: C of F_r.
+        steps: T, control steps (7: t … t + 3 s at 0.5 s).
+        hidden: width of the two hidden layers.
+        r_floor: smallest eigenvalue of every R_k (> 0).
+        q_floor: added to Q's diagonal (≥ 0).
+
+    ``forward(F_r [N, C]) -> dict(Q [N, T, 4, 4], R [N, T, 2, 2], g [N, T, 4], h [N, T, 2],
+    Z [N, T, 14])``.
+    """
+
+    def __init__(
+        self,
+        channels: int,
+        steps: int = 7,
+        hidden: int = 64,
+        r_floor: float = 1e-3,
+        q_floor: float = 0.0,
+    ):
+        super().__init__()
+        if not r_floor > 0:
+            raise ValueError(f"r_floor: must be > 0, got {r_floor!r}")
+        if not q_floor >= 0:
+            raise ValueError(f"q_floor: must be >= 0, got {q_floor!r}")
+        self.steps, self.r_floor, self.q_floor = steps, float(r_floor), float(q_floor)
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(channels),
+            nn.Linear(channels, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, steps * N_PARAMS),
+        )
+        last = self.mlp[-1]
+        with torch.no_grad():
+            last.weight.mul_(INIT_GAIN)
+            bias = torch.zeros(N_PARAMS)
+            bias[0:4] = torch.tensor([_softplus_inv(q) for q in _INIT_Q])
+            bias[4:8] = torch.tensor(_INIT_M).mul(1 / M_MAX).atanh().mul(M_MAX)
+            last.bias.copy_(bias.repeat(steps))
+
+    def forward(self, f_r: torch.Tensor) -> dict[str, torch.Tensor]:
+        z = self.mlp(f_r).unflatten(-1, (self.steps, N_PARAMS))  # [N, T, 14]
+        return {
+            "Q": q_from_params(z[..., 0:4], self.q_floor),
+            "R": r_from_params(z[..., 4:8], self.r_floor),
+            "g": z[..., 8:12],
+            "h": z[..., 12:14],
+            "Z": z,
+        }
+
+
+__all__ = ["CostMap", "M_MAX", "q_from_params", "r_from_params"]

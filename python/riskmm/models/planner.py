@@ -1,0 +1,299 @@
+"""The risk-aware planner (paper Sec. III-C, Eq. 4-10): one learned MPC per vehicle, its losses,
+and the RiskMM* collision penalty.
+
+Frames and units. Every vehicle plans in its own frame at t (x forward along its heading, y left;
+the frame of ``batch["veh_future"]``): state ``X = [s, v, l, φ]`` (m, m/s, m, rad) with
+``X_0 = [0, v0, 0, 0]``, controls ``U = [a, δ]`` (m/s², rad), ``T = 7`` steps of 0.5 s. The plan
+is ``(s, l, φ)`` of ``X_1 … X_6`` read as ``(x, y, yaw)``: ``plan [ΣV, 6, 3]``, the poses at
+t + 0.5k, k = 1 … 6, as ``veh_future``. The linearised dynamics use ``v_ref = v0`` at every step
+(or, with ``relinearize``, the speeds of a first solve, detached: a fixed-point refinement, not a
+path to differentiate), and the wheelbase ``l_fr = WHEELBASE_RATIO × box length`` (a passenger car
+of 4.5 m has about 2.7 m), at least ``MIN_WHEELBASE``.
+
+Unsolved problems. ``mpc_solve(..., return_status=True)`` flags problems that ended infeasible, at
+the active-set iteration cap or with a non-positive-definite Hessian. The planner counts them
+(``num_unsolved`` / ``num_problems``, since construction), logs a warning, returns the constant-
+velocity rollout for those rows (detached) and zeroes the gradients of those rows of every MPC
+input (a hook on the inputs), so one bad problem never puts NaN into the model.
+
+Losses (:func:`planning_loss`): the planning MSE over the valid future steps of all vehicles,
+``mean_valid (Δx² + Δy² + yaw_weight·wrap(Δyaw)²)``, and for RiskMM* (``collision_penalty > 0``)
+:func:`collision_penalty` against the other agents' GT futures.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+import torch
+from torch import nn
+
+from riskmm.ops.mpc import STATUS_OK, mpc_solve
+
+log = logging.getLogger(__name__)
+
+DT = 0.5  # s per control step
+WHEELBASE_RATIO = 0.6  # wheelbase / box length
+MIN_WHEELBASE = 0.5  # m (guards zero-size boxes)
+YAW_WEIGHT = 1.0  # rad² against m² in the planning MSE
+# Collision penalty: each box is covered by CIRCLES discs along its length; a pair of discs costs
+# relu(r_i + r_j + SAFETY_MARGIN - d_ij)². Agents whose current centre lies within SELF_RADIUS of a
+# vehicle's are that vehicle itself (distinct boxes cannot be that close without overlapping).
+CIRCLES = 3
+SAFETY_MARGIN = 0.5  # m
+SELF_RADIUS = 1.0  # m
+
+
+def wheelbase_from_length(length: torch.Tensor) -> torch.Tensor:
+    """``[N]`` box length (m) -> wheelbase (m) = ``WHEELBASE_RATIO·length``, ≥ MIN_WHEELBASE."""
+    return (WHEELBASE_RATIO * length).clamp(min=MIN_WHEELBASE)
+
+
+def constant_velocity_plan(speed: torch.Tensor, steps: int = 6, dt: float = DT) -> torch.Tensor:
+    """``speed [N]`` (m/s) -> ``[N, steps, 3]`` own-frame poses of driving straight at that
+    speed (the constant-velocity baseline of DESIGN §7, in each vehicle's frame)."""
+    t = dt * torch.arange(1, steps + 1, dtype=speed.dtype, device=speed.device)
+    plan = speed.new_zeros(speed.shape[0], steps, 3)
+    plan[..., 0] = speed[:, None] * t
+    return plan
+
+
+def plan_to_ego(plan: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """Own-frame poses ``plan [N, K, 3]`` of vehicles at ``pose [N, 3]`` (x, y, yaw in the ego
+    frame) -> ego-frame poses ``[N, K, 3]``."""
+    c, s = pose[:, None, 2].cos(), pose[:, None, 2].sin()
+    x = pose[:, None, 0] + c * plan[..., 0] - s * plan[..., 1]
+    y = pose[:, None, 1] + s * plan[..., 0] + c * plan[..., 1]
+    return torch.stack([x, y, plan[..., 2] + pose[:, None, 2]], -1)
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Angles in (-π, π] (differentiable)."""
+    return torch.atan2(a.sin(), a.cos())
+
+
+def _zero_rows_hook(bad: torch.Tensor):
+    def hook(grad: torch.Tensor) -> torch.Tensor:
+        m = bad.to(grad.device).reshape((-1,) + (1,) * (grad.dim() - 1))
+        return torch.where(m, torch.zeros_like(grad), grad)
+
+    return hook
+
+
+class MPCPlanner(nn.Module):
+    """``ops.mpc_solve`` per vehicle (module docstring). Has no parameters: what it learns comes
+    from the cost map.
+
+    Args:
+        cfg: a ``ModelConfig`` (``v_max``, ``u_min`` / ``u_max``, ``relinearize``).
+
+    ``forward(cost: dict(Q [N, T, 4, 4], R [N, T, 2, 2], g [N, T, 4], h [N, T, 2]), speed [N]
+    (m/s), size [N, 2] (length, width, m)) -> dict(plan [N, T-1, 3], X [N, T, 4], U [N, T, 2],
+    status [N] uint8)``.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.v_max = float(cfg.v_max)
+        self.u_min = None if cfg.u_min is None else tuple(float(u) for u in cfg.u_min)
+        self.u_max = None if cfg.u_max is None else tuple(float(u) for u in cfg.u_max)
+        self.relinearize = bool(cfg.relinearize)
+        self.num_problems = 0
+        self.num_unsolved = 0
+
+    def _solve(self, x0, q, r, g, h, v_ref, wb):
+        with warnings.catch_warnings():
+            # Counted and logged below (once, with the fallback that was taken).
+            warnings.filterwarnings("ignore", message="mpc_solve", category=RuntimeWarning)
+            return mpc_solve(
+                x0,
+                q,
+                r,
+                g,
+                h,
+                v_ref,
+                wb,
+                dt=DT,
+                v_max=self.v_max,
+                u_min=self.u_min,
+                u_max=self.u_max,
+                return_status=True,
+            )
+
+    def forward(
+        self, cost: dict[str, torch.Tensor], speed: torch.Tensor, size: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        q = cost["Q"]
+        n, t = q.shape[:2]
+        dtype = q.dtype
+        speed = speed.to(dtype)
+        zero = torch.zeros_like(speed)
+        x0 = torch.stack([zero, speed, zero, zero], -1)  # [N, 4]
+        v_ref = speed[:, None].expand(n, t)
+        wb = wheelbase_from_length(size[:, 0].to(dtype))
+        if n == 0:
+            x = x0[:, None].expand(0, t, 4)
+            return {
+                "plan": x0.new_zeros(0, t - 1, 3),
+                "X": x,
+                "U": x0.new_zeros(0, t, 2),
+                "status": torch.zeros(0, dtype=torch.uint8),
+            }
+        # Clones: the zero-gradient hooks below then act on the MPC's path alone.
+        ins = [x.clone() for x in (x0, q, cost["R"], cost["g"], cost["h"])]
+        x, u, status = self._solve(*ins, v_ref, wb)
+        if self.relinearize:
+            solved = (status == STATUS_OK).to(x.device)[:, None]
+            v_ref = torch.where(solved, x[..., 1].detach().nan_to_num(), v_ref)
+            x, u, status2 = self._solve(*ins, v_ref, wb)
+            status = torch.maximum(status, status2)
+        bad = (status != STATUS_OK).to(x.device)
+        n_bad = int(bad.sum())
+        self.num_problems += n
+        self.num_unsolved += n_bad
+        if n_bad:
+            log.warning(
+                "MPCPlanner: %d of %d problems unsolved (status codes %s); they drive at "
+                "constant velocity and get zero gradients (%d of %d so far)",
+                n_bad,
+                n,
+                sorted(set(status[bad.cpu()].tolist())),
+                self.num_unsolved,
+                self.num_problems,
+            )
+            s_cv = torch.cat([zero[:, None], constant_velocity_plan(speed, t - 1)[..., 0]], 1)
+            z_t = torch.zeros_like(s_cv)
+            cv_x = torch.stack([s_cv, speed[:, None].expand(n, t), z_t, z_t], -1).detach()
+            m = bad[:, None, None]
+            x = torch.where(m, cv_x, x)
+            u = torch.where(m, torch.zeros_like(u), u)
+            for inp in [*ins, v_ref, wb]:
+                if inp.requires_grad:
+                    inp.register_hook(_zero_rows_hook(bad))
+        plan = x[:, 1:, [0, 2, 3]]
+        return {"plan": plan, "X": x, "U": u, "status": status}
+
+
+def _vehicles(batch: dict, key: str) -> torch.Tensor:
+    return batch[key][batch["veh_mask"].bool()]
+
+
+def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
+    """RiskMM*'s differentiable collision penalty of ``plan [ΣV, 6, 3]`` (own frames) against the
+    other agents' GT futures, a scalar (mean over the planned vehicles).
+
+    The agents of a sample are its GT boxes (``gt_future`` with ``gt_future_valid`` and
+    ``gt_mask``; sizes from ``gt_boxes``) plus the ego (its GT future ``veh_future`` of the
+    ``veh_is_ego`` vehicle, since the ego's own box is not among the GT boxes); a vehicle skips the
+    agent that is itself (current centre within ``SELF_RADIUS``). Each box (the plan's with the
+    vehicle's size, the agent's at its GT pose of the same step) is covered by ``CIRCLES`` discs
+    along its length of radius ``hypot(width/2, length/(2·CIRCLES))``; every pair of discs costs
+    ``relu(r_i + r_j + SAFETY_MARGIN − d_ij)²`` (m²). Zero when no agent is within the margin,
+    C¹ and growing monotonically as an agent approaches. Sums over agents, steps and disc pairs.
+    """
+    mask = batch["veh_mask"].bool()
+    n = plan.shape[0]
+    if n == 0:
+        return plan.sum() * 0
+    b_n = mask.shape[0]
+    dtype = plan.dtype
+    pose = _vehicles(batch, "veh_pose").to(dtype)
+    size = _vehicles(batch, "veh_size").to(dtype)
+    sample = torch.arange(b_n, device=mask.device)[:, None].expand_as(mask)[mask]  # [N]
+    ego_plan = plan_to_ego(plan, pose)  # [N, K, 3]
+    k = plan.shape[1]
+
+    # Agents per sample: GT boxes, then the ego's GT future.
+    gt_xy = batch["gt_future"].to(dtype)  # [B, G, K, 2]
+    gt_yaw = batch["gt_future_yaw"].to(dtype)
+    gt_valid = batch["gt_future_valid"].bool() & batch["gt_mask"].bool()[..., None]
+    gt_now = batch["gt_boxes"][..., :2].to(dtype)
+    gt_size = batch["gt_boxes"][..., 3:5].to(dtype)
+    is_ego = batch["veh_is_ego"].bool() & mask
+    has_ego = is_ego.any(1)
+    e_idx = is_ego.float().argmax(1)
+    rows = torch.arange(b_n, device=mask.device)
+    e_pose = batch["veh_pose"][rows, e_idx].to(dtype)  # [B, 3]
+    e_fut = plan_to_ego(batch["veh_future"][rows, e_idx].to(dtype), e_pose)  # [B, K, 3]
+    e_valid = batch["veh_future_valid"][rows, e_idx].bool() & has_ego[:, None]
+    a_xy = torch.cat([gt_xy, e_fut[:, None, :, :2]], 1)  # [B, G+1, K, 2]
+    a_yaw = torch.cat([gt_yaw, e_fut[:, None, :, 2]], 1)
+    a_valid = torch.cat([gt_valid, e_valid[:, None]], 1)
+    a_now = torch.cat([gt_now, e_pose[:, None, :2]], 1)
+    a_size = torch.cat([gt_size, batch["veh_size"][rows, e_idx].to(dtype)[:, None]], 1)
+
+    a_xy, a_yaw, a_valid = a_xy[sample], a_yaw[sample], a_valid[sample]  # [N, A, K, ·]
+    a_now, a_size = a_now[sample], a_size[sample]  # [N, A, 2]
+    not_self = (a_now - pose[:, None, :2]).norm(dim=-1) >= SELF_RADIUS  # [N, A]
+    valid = a_valid & not_self[..., None]
+
+    def discs(xy, yaw, length, width):
+        # xy [..., 2], yaw [...], length / width broadcast to yaw -> centres [..., C, 2], r [...]
+        off = (torch.arange(CIRCLES, dtype=dtype, device=xy.device) + 0.5) / CIRCLES - 0.5
+        along = length[..., None] * off  # [..., C]
+        cen = (
+            xy[..., None, :]
+            + along[..., None] * torch.stack([yaw.cos(), yaw.sin()], -1)[..., None, :]
+        )
+        r = torch.hypot(0.5 * width, 0.5 * length / CIRCLES)
+        return cen, r
+
+    v_cen, v_r = discs(
+        ego_plan[..., :2], ego_plan[..., 2], size[:, None, 0].expand(n, k), size[:, None, 1]
+    )  # [N, K, C, 2], [N, 1] -> broadcast
+    a_cen, a_r = discs(
+        a_xy, a_yaw, a_size[..., None, 0].expand_as(a_yaw), a_size[..., None, 1]
+    )  # [N, A, K, C, 2], [N, A, 1]
+    diff = v_cen[:, None, :, :, None, :] - a_cen[:, :, :, None, :, :]  # [N, A, K, C, C, 2]
+    d = (diff.square().sum(-1) + 1e-12).sqrt()
+    reach = (v_r[:, None, :, None, None] + a_r[..., None, None] + SAFETY_MARGIN).expand_as(d)
+    pen = torch.relu(reach - d).square() * valid[..., None, None].to(dtype)
+    return pen.sum() / n
+
+
+def planning_loss(
+    plan: torch.Tensor,
+    batch: dict,
+    config=None,
+    *,
+    yaw_weight: float = YAW_WEIGHT,
+) -> dict[str, torch.Tensor]:
+    """Planning terms of ``plan [ΣV, 6, 3]`` (own frames, vehicles in ``veh_mask`` order).
+
+    Args:
+        plan: the planner's output.
+        batch: needs ``veh_future``, ``veh_future_valid``, ``veh_mask`` (and for the collision
+            term ``veh_pose``, ``veh_size``, ``veh_is_ego``, ``gt_*``).
+        config: a ``ModelConfig`` for ``plan_weight`` and ``collision_penalty`` (None: 1 and 0).
+        yaw_weight: weight of the squared heading error (rad²) against the position error (m²).
+
+    Returns:
+        ``{"plan": plan_weight · MSE}`` and, when ``collision_penalty > 0`` (RiskMM*),
+        ``"collision": collision_penalty · collision_penalty(plan, batch)``: every term is already
+        weighted, so the planning part of the total is the sum of the values. MSE = mean over the
+        valid future steps of all vehicles of ``Δx² + Δy² + yaw_weight·wrap(Δyaw)²``; 0 when no
+        step is valid.
+    """
+    plan_weight = 1.0 if config is None else float(config.plan_weight)
+    coll = 0.0 if config is None else float(config.collision_penalty)
+    gt = _vehicles(batch, "veh_future").to(plan.dtype)
+    valid = _vehicles(batch, "veh_future_valid").to(plan.dtype)
+    err = (plan[..., :2] - gt[..., :2]).square().sum(-1)
+    err = err + yaw_weight * wrap_angle(plan[..., 2] - gt[..., 2]).square()
+    mse = (err * valid).sum() / valid.sum().clamp(min=1)
+    out = {"plan": plan_weight * mse}
+    if coll > 0:
+        out["collision"] = coll * collision_penalty(plan, batch)
+    return out
+
+
+__all__ = [
+    "MPCPlanner",
+    "collision_penalty",
+    "constant_velocity_plan",
+    "plan_to_ego",
+    "planning_loss",
+    "wheelbase_from_length",
+    "wrap_angle",
+]
