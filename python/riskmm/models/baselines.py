@@ -194,10 +194,10 @@ class ModularPlanner(nn.Module):
         g[:, 1:, 0] = FIELD_WEIGHT * field
         g[:, 1:, 2] = FIELD_WEIGHT * grad_l
         g[:, :, 1] = -Q_SPEED * v0[:, None]
-        q = torch.diag_embed(
-            torch.tensor([0.0, Q_SPEED, Q_LANE, Q_HEADING], dtype=v0.dtype).expand(n, t, 4)
-        )
-        r = torch.diag_embed(torch.tensor([R_ACC, R_STEER], dtype=v0.dtype).expand(n, t, 2))
+        q_diag = torch.tensor([0.0, Q_SPEED, Q_LANE, Q_HEADING], dtype=v0.dtype, device=v0.device)
+        r_diag = torch.tensor([R_ACC, R_STEER], dtype=v0.dtype, device=v0.device)
+        q = torch.diag_embed(q_diag.expand(n, t, 4))
+        r = torch.diag_embed(r_diag.expand(n, t, 2))
         return {"Q": q, "R": r, "g": g, "h": v0.new_zeros(n, t, 2)}
 
     def risk_field(self, detections: list[dict], grid: BevGrid) -> torch.Tensor:

@@ -148,7 +148,8 @@ class MPCPlanner(nn.Module):
             v_ref = torch.where(solved, x[..., 1].detach().nan_to_num(), v_ref)
             x, u, status2 = self._solve(*ins, v_ref, wb)
             status = torch.maximum(status, status2)
-        bad = (status != STATUS_OK).to(x.device)
+        bad_status = status != STATUS_OK  # on status's device (the twin's is x's)
+        bad = bad_status.to(x.device)
         n_bad = int(bad.sum())
         self.num_problems += n
         self.num_unsolved += n_bad
@@ -158,7 +159,7 @@ class MPCPlanner(nn.Module):
                 "constant velocity and get zero gradients (%d of %d so far)",
                 n_bad,
                 n,
-                sorted(set(status[bad.cpu()].tolist())),
+                sorted(set(status[bad_status].tolist())),
                 self.num_unsolved,
                 self.num_problems,
             )
