@@ -290,10 +290,40 @@ def test_riskmm_forward_loss_on_toy_batch(kind):
     per = cfg.model.channels // cfg.model.compression_ratio * h * w * 16
     assert out["bits"].tolist() == [[0.0, per, per], [0.0, per, 0.0]]
     losses = model.loss(out, batch)
-    assert "total" in losses and torch.isfinite(losses["total"])
-    (out["features"].square().mean() + losses["total"]).backward()
+    assert {"det_cls", "det_box", "det_dir", "pred", "total"} <= set(losses)
+    assert torch.isfinite(losses["total"])
+    losses["total"].backward()
     grad = model.pillars.linear.weight.grad
     assert grad is not None and grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("planner", ["mpc", "cnn", "modular"])
+def test_riskmm_stage_two_outputs_loss_detect_interpret(planner):
+    cfg = tiny_config(f"model.planner={planner}")
+    torch.manual_seed(0)
+    model = RiskMM(cfg.model, cfg.data)
+    batch = toy_batch(cfg.data, batch_size=2, agents=3, boxes=4, points_per_box=20,
+                      ground_points=100)  # fmt: skip
+    out = model(batch, stage=2)
+    h, w = cfg.data.bev_grid().shape
+    n_veh = int(batch["veh_mask"].sum())
+    assert out["occupancy"].shape == (2, 7, h, w) and out["flow"].shape == (2, 6, h, w, 2)
+    assert out["plan"].shape == (n_veh, 6, 3)
+    if planner == "mpc":
+        assert out["risk_map"].shape == (n_veh, h * w)
+        torch.testing.assert_close(out["risk_map"].sum(1), torch.ones(n_veh))
+        assert model.risk_map is not None and model.cost_map is not None
+    else:
+        assert model.risk_map is None and model.cost_map is None
+    losses = model.loss(out, batch)
+    assert {"occ_bce", "occ_dice", "flow", "plan", "total"} <= set(losses)
+    losses["total"].backward()
+    assert model.pillars.linear.weight.grad.abs().sum() > 0
+    dets = model.detect(out)
+    assert len(dets) == 2 and dets[0]["future"].shape[1:] == (6, 2)
+    if planner == "mpc":
+        info = model.interpret(batch)
+        assert info[0]["risk_map"].shape == (int(batch["veh_mask"][0].sum()), h, w)
 
 
 def test_riskmm_has_the_design_submodules_and_checks_grids():

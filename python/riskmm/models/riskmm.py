@@ -13,19 +13,21 @@ Risk recognition and planning (Sec. III-B/C, stage 2 only):
     F_p' + vehicles ──risk_map──▶ F_r [ΣV, C], W_r [ΣV, H·W] ──cost_map──▶ Q, R, g, h
       ──planner (MPC)──▶ plan [ΣV, 6, 3]
 
+``model.planner`` picks the planning stage: ``"mpc"`` (the above), ``"cnn"`` (CNNPlanner on F_p:
+no risk map, no cost map, no MPC) or ``"modular"`` (ModularPlanner: the model's own detections and
+predictions → hand-crafted risk field → the same MPC); ``risk_map`` and ``cost_map`` are None
+for the last two. The vehicles are the batch's ``veh_*`` (ego first, ``veh_mask`` order), so plans
+line up with ``veh_future``; with ``risk_queries == "detections"`` and the model in eval mode,
+each non-ego vehicle's risk-map query sits at the nearest detected box centre within
+``QUERY_SNAP`` m (else its GT position): the risk map then attends from what the model perceived.
+
 Training has two stages (``forward(batch, stage)``): stage 1 runs scenario awareness and its two
 auxiliary heads; stage 2 runs everything. ``loss`` returns each term the outputs allow, unweighted
-as the heads define them (the planner's terms come weighted by ``planning_loss``), and ``"total"``
-= Σ weight·term with each head's ``loss_weights``.
-
-The heads, risk map, cost map and planner are built from the modules that exist in the package
-(their files land separately); a missing one is ``None`` and its outputs and losses are absent.
+as the heads define them (the planner's terms come weighted from ``planning_loss``), and
+``"total"`` = Σ weight·term with each head's ``loss_weights``.
 """
 
 from __future__ import annotations
-
-import importlib
-import importlib.util
 
 import torch
 from torch import nn
@@ -33,20 +35,22 @@ from torch import nn
 from riskmm.config import Config, ModelConfig
 from riskmm.data.sample import SampleConfig
 from riskmm.models.backbone import BEVBackbone
+from riskmm.models.baselines import CNNPlanner, ModularPlanner
 from riskmm.models.compression import Compression
+from riskmm.models.cost_map import CostMap
+from riskmm.models.detection_head import DetectionHead
 from riskmm.models.fusion import build_fusion
+from riskmm.models.interpret import interpret
 from riskmm.models.map_encoder import MapEncoder
+from riskmm.models.occupancy_head import FlowHead, OccupancyHead
 from riskmm.models.pillars import PillarVFE
+from riskmm.models.planner import MPCPlanner, planning_loss
+from riskmm.models.prediction_head import PredictionHead
+from riskmm.models.risk_map import RiskMap
 from riskmm.models.temporal_fusion import TemporalFusion
 from riskmm.models.warp import warp_to_ego
 
-
-def _optional(module: str, name: str):
-    """``riskmm.models.<module>.<name>`` if that module exists in the package, else None."""
-    full = f"riskmm.models.{module}"
-    if importlib.util.find_spec(full) is None:
-        return None
-    return getattr(importlib.import_module(full), name, None)
+QUERY_SNAP = 2.0  # m: a detection this close to a vehicle stands in for it as a risk query
 
 
 def check_grids(config: ModelConfig, data: SampleConfig) -> None:
@@ -125,27 +129,27 @@ class RiskMM(nn.Module):
             if cfg.use_map
             else None
         )
-        # --- auxiliary heads (detection, prediction) and risk / planning ---
-        self.detection_head = self._build("detection_head", "DetectionHead", cfg, self.grid)
-        self.prediction_head = self._build("prediction_head", "PredictionHead", cfg, self.grid)
-        self.occupancy_head = self._build("occupancy_head", "OccupancyHead", cfg, self.grid)
-        self.flow_head = self._build("occupancy_head", "FlowHead", cfg, self.grid)
-        self.risk_map = self._build("risk_map", "RiskMap", c, cfg.risk_heads, self.grid)
-        self.cost_map = self._build(
-            "cost_map",
-            "CostMap",
-            c,
-            steps=data.future + 1,
-            hidden=cfg.cost_hidden,
-            r_floor=cfg.r_floor,
-            q_floor=cfg.q_floor,
-        )
-        self.planner = self._build("planner", "MPCPlanner", cfg)
-
-    @staticmethod
-    def _build(module: str, name: str, *args, **kw) -> nn.Module | None:
-        cls = _optional(module, name)
-        return cls(*args, **kw) if cls is not None else None
+        # --- auxiliary heads (detection, prediction) ---
+        self.detection_head = DetectionHead(cfg, self.grid)
+        self.prediction_head = PredictionHead(cfg, self.grid, steps=data.future)
+        # --- risk recognition and planning ---
+        self.occupancy_head = OccupancyHead(cfg, self.grid, steps=data.future + 1)
+        self.flow_head = FlowHead(cfg, self.grid, steps=data.future)
+        self.risk_map = self.cost_map = None
+        if cfg.planner == "mpc":
+            self.risk_map = RiskMap(c, cfg.risk_heads, self.grid)
+            self.cost_map = CostMap(
+                c,
+                steps=data.future + 1,
+                hidden=cfg.cost_hidden,
+                r_floor=cfg.r_floor,
+                q_floor=cfg.q_floor,
+            )
+            self.planner: nn.Module = MPCPlanner(cfg)
+        elif cfg.planner == "cnn":
+            self.planner = CNNPlanner(cfg, self.grid)
+        else:
+            self.planner = ModularPlanner(cfg, steps=data.future + 1)
 
     # ------------------------------------------------------------------------------------------
     def scene_feature(self, batch: dict) -> dict[str, torch.Tensor]:
@@ -176,61 +180,73 @@ class RiskMM(nn.Module):
         return {"features": f_p, "fused": f_s, "bits": bits}
 
     def forward(self, batch: dict, stage: int = 2) -> dict:
-        """Outputs (DESIGN §6): ``features`` F_p, ``bits [B, A]``; with the heads present ``det``
-        (dict of cls / box / dir maps) and ``pred`` (offsets); stage 2 adds ``occupancy [B, T, H,
-        W]`` (logits), ``flow [B, T−1, H, W, 2]``, ``risk_map [ΣV, H·W]``, ``cost`` (Q, R, g, h),
-        ``plan [ΣV, 6, 3]``."""
+        """Outputs (DESIGN §6): ``features`` F_p [B, C, H, W], ``fused`` F_s, ``bits [B, A]``,
+        ``det`` (dict of ``cls [B, n_a, H, W]``, ``box [B, n_a·7, H, W]``, ``dir [B, n_a·2, H,
+        W]``), ``pred`` (offsets ``[B, n_a·6·2, H, W]``); stage 2 adds ``occupancy [B, T, H, W]``
+        (logits), ``flow [B, T−1, H, W, 2]``, ``plan [ΣV, 6, 3]`` and, with the MPC planner,
+        ``risk_map [ΣV, H·W]``, ``cost`` (Q, R, g, h, Z) and ``plan_status [ΣV]``."""
         if stage not in (1, 2):
             raise ValueError(f"stage: expected 1 or 2, got {stage!r}")
         out = self.scene_feature(batch)
         f_p = out["features"]
-        if self.detection_head is not None:
-            out["det"] = self.detection_head(f_p)
-        if self.prediction_head is not None:
-            out["pred"] = self.prediction_head(f_p)
+        out["det"] = self.detection_head(f_p)
+        out["pred"] = self.prediction_head(f_p)
         if stage == 1:
             return out
-        risk_feature = f_p
-        if self.occupancy_head is not None:
-            out["occupancy"], risk_feature = self.occupancy_head(f_p)
-        if self.flow_head is not None:
-            out["flow"] = self.flow_head(risk_feature)
-        if self.risk_map is not None and self.cost_map is not None and self.planner is not None:
-            veh_mask = batch["veh_mask"].bool()
-            f_r, w_r = self.risk_map(risk_feature, batch["veh_pose"][..., :2], veh_mask)
+        out["occupancy"], f_occ = self.occupancy_head(f_p)  # F_p': the risk map's feature
+        out["flow"] = self.flow_head(f_occ)
+        veh_mask = batch["veh_mask"].bool()
+        speed, size = batch["veh_speed"], batch["veh_size"]
+        if self.config.planner == "mpc":
+            f_r, w_r = self.risk_map(f_occ, self._risk_queries(out, batch), veh_mask)
             cost = self.cost_map(f_r)
-            planned = self.planner(cost, batch["veh_speed"][veh_mask], batch["veh_size"][veh_mask])
+            planned = self.planner(cost, speed[veh_mask], size[veh_mask])
             out.update(risk_map=w_r, cost=cost, plan=planned["plan"], plan_status=planned["status"])
+        elif self.config.planner == "cnn":
+            out["plan"] = self.planner(f_p, batch["veh_pose"], veh_mask, speed)
+        else:
+            dets = self.detect(out)
+            out["plan"] = self.planner(dets, batch["veh_pose"], size, speed, veh_mask)
         return out
+
+    def _risk_queries(self, out: dict, batch: dict) -> torch.Tensor:
+        """``[B, V, 2]`` ego-frame positions of the risk map's vehicle queries (module
+        docstring)."""
+        xy = batch["veh_pose"][..., :2]
+        if self.training or self.config.risk_queries != "detections":
+            return xy
+        xy = xy.clone()
+        for b, det in enumerate(self.detect(out)):
+            centres = det["boxes"][:, :2].to(xy.dtype)
+            if centres.shape[0] == 0:
+                continue
+            dist, near = torch.cdist(xy[b], centres).min(1)  # [V]
+            snap = (dist <= QUERY_SNAP) & ~batch["veh_is_ego"][b].bool()
+            xy[b] = torch.where(snap[:, None], centres[near], xy[b])
+        return xy
 
     def loss(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         """Named loss terms for what ``outputs`` contain, and ``"total"`` (module docstring)."""
         terms: dict[str, torch.Tensor] = {}
         weights: dict[str, float] = {}
 
-        def add(head, values: dict) -> None:
+        def add(values: dict, head_weights: dict) -> None:
             terms.update(values)
-            w = getattr(head, "loss_weights", None) or {}
-            weights.update({k: float(w.get(k, 1.0)) for k in values})
+            weights.update({k: float(head_weights.get(k, 1.0)) for k in values})
 
-        if "det" in outputs:
-            add(self.detection_head, self.detection_head.loss(outputs["det"], batch))
-        if "pred" in outputs:
-            add(
-                self.prediction_head,
-                self.prediction_head.loss(outputs["pred"], outputs["det"], batch),
-            )
+        targets = self.detection_head.targets(batch)  # shared by both auxiliary heads
+        det = self.detection_head.loss(outputs["det"], batch, targets)
+        add(det, self.detection_head.loss_weights)
+        pred = self.prediction_head.loss(outputs["pred"], outputs["det"], batch, targets)
+        add(pred, self.prediction_head.loss_weights)
         if "occupancy" in outputs:
-            add(self.occupancy_head, self.occupancy_head.loss(outputs["occupancy"], batch))
+            occ = self.occupancy_head.loss(outputs["occupancy"], batch)
+            add(occ, self.occupancy_head.loss_weights)
         if "flow" in outputs:
-            add(self.flow_head, self.flow_head.loss(outputs["flow"], batch))
+            add(self.flow_head.loss(outputs["flow"], batch), self.flow_head.loss_weights)
         if "plan" in outputs:
-            planning_loss = _optional("planner", "planning_loss")
-            values = planning_loss(outputs["plan"], batch, self.config)
-            terms.update(values)
-            weights.update({k: 1.0 for k in values})  # planning_loss weights its own terms
-        ref = outputs["features"]
-        total = ref.new_zeros(())
+            add(planning_loss(outputs["plan"], batch, self.config), {})  # already weighted
+        total = outputs["features"].new_zeros(())
         for k, v in terms.items():
             total = total + weights[k] * v
         terms["total"] = total
@@ -239,19 +255,12 @@ class RiskMM(nn.Module):
     @torch.no_grad()
     def detect(self, outputs: dict) -> list[dict]:
         """Per sample: ``boxes [K, 7]``, ``scores [K]``, ``labels [K]``, ``future [K, 6, 2]``
-        (ego frame), from the detection and prediction heads."""
-        if self.detection_head is None:
-            raise RuntimeError("detect: this package has no detection head")
+        (ego frame), from the detection and prediction heads (DESIGN §6)."""
         dets = self.detection_head.decode(outputs["det"])
-        if self.prediction_head is not None and "pred" in outputs:
-            dets = self.prediction_head.decode(outputs["pred"], dets)
-        return dets
+        return self.prediction_head.decode(outputs["pred"], dets)
 
-    @torch.no_grad()
     def interpret(self, batch: dict) -> list[dict]:
-        """Per sample the risk map, cost weights and plan of each vehicle (``riskmm.models.
-        interpret``)."""
-        fn = _optional("interpret", "interpret")
-        if fn is None:
-            raise RuntimeError("interpret: this package has no riskmm.models.interpret")
-        return fn(self, batch)
+        """Per sample, numpy: ``risk_map [V, H, W]``, ``Q [V, T, 4]``, ``R [V, T, 2, 2]``,
+        ``g [V, T, 4]``, ``h [V, T, 2]``, ``plan [V, 6, 3]``, ``veh_ids [V]`` (eval mode, no
+        gradients; ``riskmm.models.interpret``)."""
+        return interpret(self, batch)
