@@ -45,6 +45,9 @@ STAGES = (
     "detection_head",
     "prediction_head",
 )
+# The heads' backward starts with the loss's; it is reported for both heads together.
+TIMED_BACKWARD = STAGES[:6]
+COLUMNS = (*STAGES[:6], "heads", "loss", "optimizer")
 
 
 class StageClock:
@@ -60,7 +63,8 @@ class StageClock:
                 continue
             mod.register_forward_pre_hook(self._pre(name))
             mod.register_forward_hook(self._post(name))
-            mod.register_full_backward_pre_hook(self._bwd(name))
+            if name in TIMED_BACKWARD:
+                mod.register_full_backward_pre_hook(self._bwd(name))
 
     def _pre(self, name):
         def hook(mod, args):
@@ -84,9 +88,10 @@ class StageClock:
         self.fwd.clear()
         self.bwd_start.clear()
 
-    def backward_times(self, end: float) -> dict[str, float]:
-        """Each stage's backward: from its start to the next stage (in backward order)'s start."""
-        order = sorted(self.bwd_start.items(), key=lambda kv: kv[1])
+    def backward_times(self, start: float, end: float) -> dict[str, float]:
+        """Each stage's backward: from its start to the next stage (in backward order)'s start;
+        ``heads`` from the start of the backward pass to the map encoder's (or fusion's)."""
+        order = sorted([("heads", start), *self.bwd_start.items()], key=lambda kv: kv[1])
         out = {}
         for i, (name, t) in enumerate(order):
             nxt = order[i + 1][1] if i + 1 < len(order) else end
@@ -112,33 +117,34 @@ def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> d
     params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=0.01)
     clock = StageClock(model)
-    has_loss = model.detection_head is not None
 
     def step():
         out = model(batch, stage=1)
-        losses = model.loss(out, batch)
-        total = losses["total"] if has_loss else out["features"].square().mean()
+        t_loss = time.perf_counter()
+        total = model.loss(out, batch)["total"]
         opt.zero_grad(set_to_none=True)
         t_bwd = time.perf_counter()
         total.backward()
         t_end = time.perf_counter()
         opt.step()
-        return t_bwd, t_end
+        return t_loss, t_bwd, t_end
 
     step()  # warm-up (allocator, oneDNN primitives)
     times, cpu, shares = [], [], []
     for _ in range(repeat):
         clock.reset()
         c0, t0 = time.process_time(), time.perf_counter()
-        t_bwd, t_end = step()
+        t_loss, t_bwd, t_end = step()
         t1 = time.perf_counter()
         times.append(t1 - t0)
         cpu.append(time.process_time() - c0)
-        bwd = clock.backward_times(t_end)
-        shares.append(
-            {s: clock.fwd.get(s, 0.0) + bwd.get(s, 0.0) for s in STAGES if s in clock.fwd}
-            | {"optimizer": t1 - t_end}
-        )
+        bwd = clock.backward_times(t_bwd, t_end)
+        fwd = clock.fwd
+        share = {s: fwd.get(s, 0.0) + bwd.get(s, 0.0) for s in TIMED_BACKWARD}
+        share["heads"] = fwd["detection_head"] + fwd["prediction_head"] + bwd["heads"]
+        share["loss"] = t_bwd - t_loss
+        share["optimizer"] = t1 - t_end
+        shares.append(share)
     med = statistics.median(times)
     mid = shares[times.index(sorted(times)[len(times) // 2])]
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -156,7 +162,6 @@ def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> d
             k: v / times[times.index(sorted(times)[len(times) // 2])] for k, v in mid.items()
         },
         "peak_rss_mib": peak_kib / 1024,
-        "loss": "stage-1 total" if has_loss else "mean square of F_p (no heads in the package)",
         "load": os.getloadavg()[0],
     }
 
@@ -176,7 +181,7 @@ def _table(rows: list[dict]) -> str:
     lines.append("")
     lines.append("Share of the step per stage (forward + backward, the median step):")
     lines.append("")
-    keys = [*STAGES, "optimizer"]
+    keys = list(COLUMNS)
     lines.append("| config | " + " | ".join(keys) + " |")
     lines.append("|---|" + "---|" * len(keys))
     for r in rows:
@@ -212,7 +217,7 @@ def main() -> None:
         "## model: RiskMM stage-1 step (forward + backward + AdamW), batch of 2\n\n"
         f"Machine: {machine()}; load average during the runs {loads} "
         f"(`python benches/model.py`). Batch: `toy_batch` with {args.agents} agents x history "
-        f"frames, ~{args.points} points per cloud. Loss: {rows[0]['loss']}. Peak memory = peak "
+        f"frames, ~{args.points} points per cloud; loss: the stage-1 total. Peak memory = peak "
         "RSS of the process (model, batch, activations and gradients).\n\n" + _table(rows)
     )
     if not args.no_write:

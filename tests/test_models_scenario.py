@@ -24,6 +24,17 @@ from riskmm.models.pillars import dynamic_pillars, point_features
 
 FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
 
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: thread hand-offs cost more than they save (and much more on a shared CI
+    machine), so these tests run torch on one thread."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # A small scene: 32 x 16 m evaluation range, 0.8 m pillars, 1.6 m fusion grid (10 x 20 cells).
 TINY = [
     "data.eval_range=[-16, -8, 16, 8]",
@@ -348,3 +359,34 @@ def test_riskmm_has_the_design_submodules_and_checks_grids():
     bad = tiny_config("data.pc_range=[-20, -8, -8, 20, 8, 4]")
     with pytest.raises(ValueError, match="pc_range"):
         RiskMM(bad.model, bad.data)
+
+
+def test_stage_one_overfits_two_samples():
+    """A short stage-1 run on two toy samples (2 agents each) cuts the detection loss >= 5x and
+    detects every box at IoU 0.5 (AP 1 expected; >= 0.9 required), in eval mode."""
+    from riskmm.metrics.detection import average_precision
+
+    cfg = tiny_config(
+        "data.eval_range=[-24, -16, 24, 16]", "data.pc_range=[-24, -16, -8, 24, 16, 4]"
+    )
+    torch.manual_seed(0)
+    batch = toy_batch(cfg.data, batch_size=2, agents=2, boxes=4, points_per_box=60,
+                      ground_points=300, seed=1)  # fmt: skip
+    model = RiskMM(cfg.model, cfg.data)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.0)
+    det_terms = ("det_cls", "det_box", "det_dir")
+    history = []
+    for _ in range(70):
+        losses = model.loss(model(batch, stage=1), batch)
+        history.append(sum(losses[k].item() for k in det_terms))
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+    assert history[0] / history[-1] >= 5.0
+    model.eval()
+    with torch.no_grad():
+        dets = model.detect(model(batch, stage=1))
+    bev = [0, 1, 3, 4, 6]  # (x, y, l, w, yaw)
+    gt = [batch["gt_boxes"][b][batch["gt_mask"][b]][:, bev] for b in range(2)]
+    ap = average_precision([d["boxes"][:, bev] for d in dets], [d["scores"] for d in dets], gt)
+    assert ap >= 0.9

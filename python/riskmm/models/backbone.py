@@ -20,7 +20,7 @@ from torch import nn
 def _conv_bn_relu(c_in: int, c_out: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=kernel // 2, bias=False),
-        nn.BatchNorm2d(c_out, eps=1e-3, momentum=0.01),
+        nn.BatchNorm2d(c_out, eps=1e-3),
         nn.ReLU(inplace=True),
     )
 
@@ -84,7 +84,7 @@ class BEVBackbone(nn.Module):
             self.deblocks.append(
                 nn.Sequential(
                     up,
-                    nn.BatchNorm2d(upsample_channels[i], eps=1e-3, momentum=0.01),
+                    nn.BatchNorm2d(upsample_channels[i], eps=1e-3),
                     nn.ReLU(inplace=True),
                 )
             )

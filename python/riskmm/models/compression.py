@@ -22,7 +22,7 @@ _BITS = {"float16": 16, "float32": 32}
 def _conv_bn_relu(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
-        nn.BatchNorm2d(c_out, eps=1e-3, momentum=0.01),
+        nn.BatchNorm2d(c_out, eps=1e-3),
         nn.ReLU(inplace=True),
     )
 

@@ -141,7 +141,7 @@ class PillarVFE(nn.Module):
         self.grid_shape = (gy, gx)  # (H_p, W_p)
         self.out_channels = out_channels
         self.linear = nn.Linear(N_POINT_FEATURES, out_channels, bias=False)
-        self.norm = nn.BatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
+        self.norm = nn.BatchNorm1d(out_channels, eps=1e-3)
 
     def forward(
         self, points: torch.Tensor, point_cloud: torch.Tensor, active: torch.Tensor
