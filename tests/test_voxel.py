@@ -316,3 +316,318 @@ def test_equal_to_spconv_on_a_lidar_sized_cloud():
     expect = [t.numpy() for t in gen(torch.from_numpy(pts))]
     got = ops.voxelize(torch.from_numpy(pts), voxel_size=vs, pc_range=pr, max_voxels=16000)
     assert_same(got, expect)
+
+
+# ------------------------------------------------------------------------------------------------
+# dynamic voxels: voxelize_dynamic / voxelize_dynamic_batch / pillar_segments /
+# point_features_dynamic
+# ------------------------------------------------------------------------------------------------
+
+
+def reference_voxelize_dynamic(points, voxel_size, pc_range):
+    """Point by point in float32, as ``reference_voxelize`` but with no caps and no padding."""
+    pts = np.asarray(points, dtype=np.float32)
+    vs = np.asarray(voxel_size, dtype=np.float32)
+    lo = np.asarray(pc_range[:3], dtype=np.float32)
+    hi = np.asarray(pc_range[3:], dtype=np.float32)
+    grid = [math.floor(float((hi[i] - lo[i]) / vs[i]) + 0.5) for i in range(3)]
+    table: dict[tuple[int, int, int], int] = {}
+    coords, point_voxel = [], []
+    for p in pts:
+        c = [int(np.floor((p[i] - lo[i]) / vs[i])) if np.isfinite(p[i]) else -1 for i in range(3)]
+        if not np.isfinite(p).all() or any(c[i] < 0 or c[i] >= grid[i] for i in range(3)):
+            point_voxel.append(-1)
+            continue
+        key = (c[2], c[1], c[0])
+        if key not in table:
+            table[key] = len(coords)
+            coords.append(key)
+        point_voxel.append(table[key])
+    return (
+        np.asarray(coords, dtype=np.int32).reshape(len(coords), 3),
+        np.asarray(point_voxel, dtype=np.int64),
+    )
+
+
+def reference_segments(point_voxel, m):
+    order = [i for v in range(m) for i in range(len(point_voxel)) if point_voxel[i] == v]
+    counts = [int((np.asarray(point_voxel) == v).sum()) for v in range(m)]
+    return np.asarray(order, dtype=np.int64), np.asarray(counts, dtype=np.int64)
+
+
+def assert_equal_arrays(got, expect, names):
+    for g, e, name in zip(got, expect, names, strict=True):
+        g = g.numpy() if isinstance(g, torch.Tensor) else g
+        assert g.shape == e.shape and g.dtype == e.dtype, (name, g.shape, e.shape, g.dtype)
+        np.testing.assert_array_equal(g, e, err_msg=name)
+
+
+DYN = ("coords", "point_voxel")
+
+
+@given(clouds())
+def test_voxelize_dynamic_matches_reference(points):
+    expect = reference_voxelize_dynamic(points, VS, PR)
+    t = torch.from_numpy(points)
+    assert_equal_arrays(ops.voxelize_dynamic(t, voxel_size=VS, pc_range=PR), expect, DYN)
+    assert_equal_arrays(ops.voxelize_dynamic_torch(t, voxel_size=VS, pc_range=PR), expect, DYN)
+
+
+@given(clouds())
+def test_voxelize_dynamic_agrees_with_padded_voxelize(points):
+    """Same voxels as ``voxelize`` without caps, and each voxel holds its points in input order."""
+    t = torch.from_numpy(points)
+    coords, pv = ops.voxelize_dynamic(t, voxel_size=VS, pc_range=PR)
+    v, c, n = ops.voxelize(t, voxel_size=VS, pc_range=PR, max_points=200, max_voxels=10**6)
+    assert torch.equal(coords, c)
+    counts = torch.bincount(pv[pv >= 0], minlength=coords.shape[0])
+    assert counts.tolist() == n.tolist()
+    for vox in range(coords.shape[0]):
+        mine = t[(pv == vox).nonzero().squeeze(1)]
+        assert torch.equal(mine, v[vox, : n[vox]])
+
+
+@given(
+    st.integers(3, 6).flatmap(lambda f: st.lists(clouds(max_n=60, f=f), min_size=0, max_size=5)),
+)
+def test_voxelize_dynamic_batch_offsets(cloud_list):
+    ts = [torch.from_numpy(x) for x in cloud_list]
+    got = ops.voxelize_dynamic_batch(ts, voxel_size=VS, pc_range=PR)
+    coords, pvs, m = [], [], 0
+    for b, x in enumerate(cloud_list):
+        c, pv = reference_voxelize_dynamic(x, VS, PR)
+        coords.append(np.column_stack([np.full(len(c), b, np.int32), c]).astype(np.int32))
+        pvs.append(np.where(pv >= 0, pv + m, pv))
+        m += len(c)
+    expect = (
+        np.concatenate(coords).reshape(-1, 4) if coords else np.zeros((0, 4), np.int32),
+        np.concatenate(pvs).astype(np.int64) if pvs else np.zeros((0,), np.int64),
+    )
+    assert_equal_arrays(got, expect, DYN)
+    if ts:
+        twin = ops.voxel._dynamic_batch_torch(ts, VS, PR)
+        assert_equal_arrays(twin, expect, DYN)
+
+
+def _sweep(n, seed):
+    rng = np.random.default_rng(seed)
+    r = 2 + 70 * rng.uniform(0, 1, n) ** 2
+    a = rng.uniform(0, 2 * np.pi, n)
+    pts = np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-3, 1, n), rng.uniform(0, 1, n)], 1)
+    return pts.astype(np.float32)
+
+
+def test_voxelize_dynamic_large_cloud_and_batch():
+    """Past the parallel-numbering threshold (65536 points): Rust = twin = padded coords."""
+    kw = dict(voxel_size=(0.16, 0.16, 4.0), pc_range=(-70.4, -40.0, -3.0, 70.4, 40.0, 1.0))
+    pts = _sweep(150_000, 3)
+    pts[::97, 0] = np.nan
+    t = torch.from_numpy(pts)
+    got = ops.voxelize_dynamic(t, **kw)
+    twin = ops.voxelize_dynamic_torch(t, **kw)
+    assert_equal_arrays(got, [x.numpy() for x in twin], DYN)
+    _, c, n = ops.voxelize(t, **kw, max_points=1, max_voxels=10**6)
+    assert torch.equal(got[0], c) and int((got[1] >= 0).sum()) > 0
+    assert bool((got[1][::97] == -1).all())
+    clouds_ = [t, t[:1000], torch.zeros((0, 4)), t[5000:]]
+    bc, bpv = ops.voxelize_dynamic_batch(clouds_, **kw)
+    tc, tpv = ops.voxel._dynamic_batch_torch(clouds_, *kw.values())
+    assert torch.equal(bc, tc) and torch.equal(bpv, tpv)
+
+
+@given(clouds())
+def test_pillar_segments_is_a_stable_counting_sort(points):
+    coords, pv = ops.voxelize_dynamic(torch.from_numpy(points), voxel_size=VS, pc_range=PR)
+    expect = reference_segments(pv.numpy(), coords.shape[0])
+    assert_equal_arrays(ops.pillar_segments(pv, coords.shape[0]), expect, ("order", "counts"))
+    assert_equal_arrays(ops.pillar_segments_torch(pv, coords.shape[0]), expect, ("order", "counts"))
+
+
+@given(st.integers(3, 6).flatmap(lambda f: st.lists(clouds(f=f), min_size=1, max_size=3)))
+def test_point_features_dynamic_equal_padded_features(cloud_list):
+    """Bit-equal to ``pillar_point_features`` row for row when no voxel is capped."""
+    ts = [torch.from_numpy(x) for x in cloud_list]
+    kw = dict(voxel_size=VS, pc_range=PR)
+    coords, pv = ops.voxelize_dynamic_batch(ts, **kw)
+    pts = torch.cat(ts)
+    feats = ops.point_features_dynamic(pts, pv, coords, **kw)
+    f = pts.shape[1]
+    assert feats.shape == (pts.shape[0], f + 6) and feats.dtype == torch.float32
+    v, c, n = ops.voxelize_batch(ts, **kw, max_points=200, max_voxels=10**6)
+    assert torch.equal(c, coords)
+    padded = ops.pillar_point_features(v, n, c, **kw)
+    order, counts = ops.pillar_segments(pv, coords.shape[0])
+    expect = torch.zeros_like(feats)
+    slot = torch.cat([torch.arange(k) for k in counts.tolist()]) if len(counts) else order
+    vox = torch.repeat_interleave(torch.arange(len(counts)), counts)
+    expect[order] = padded[vox, slot]
+    assert torch.equal(feats, expect)
+    twin = ops.point_features_dynamic_torch(pts, pv, coords, **kw)
+    torch.testing.assert_close(twin, expect, rtol=0, atol=1e-5)
+    # One cloud with [M, 3] coords: the rows of cloud 0 (its voxels come first in the batch).
+    c0, pv0 = ops.voxelize_dynamic(ts[0], **kw)
+    single = ops.point_features_dynamic(ts[0], pv0, c0, **kw)
+    assert torch.equal(single, feats[: len(ts[0])])
+
+
+def test_point_features_dynamic_ten_channels_by_hand():
+    pts = torch.tensor([[0.1, 0.2, 0.0, 0.5], [0.3, 0.4, 0.5, 0.7], [9.0, 0.0, 0.0, 1.0]])
+    coords, pv = ops.voxelize_dynamic(pts, voxel_size=VS, pc_range=PR)
+    assert pv.tolist() == [0, 0, -1] and coords.tolist() == [[1, 6, 8]]
+    feats = ops.point_features_dynamic(pts, pv, coords, voxel_size=VS, pc_range=PR)
+    # Mean (0.2, 0.3, 0.25); centre of cell (x 8, y 6, z 1) is (0.25, 0.25, 1.0).
+    expect = torch.tensor(
+        [
+            [0.1, 0.2, 0.0, 0.5, -0.1, -0.1, -0.25, -0.15, -0.05, -1.0],
+            [0.3, 0.4, 0.5, 0.7, 0.1, 0.1, 0.25, 0.05, 0.15, -0.5],
+            [0.0] * 10,
+        ]
+    )
+    torch.testing.assert_close(feats, expect, rtol=0, atol=1e-6)
+
+
+def test_dynamic_empty_inputs():
+    kw = dict(voxel_size=VS, pc_range=PR)
+    c, pv = ops.voxelize_dynamic(torch.zeros((0, 4)), **kw)
+    assert c.shape == (0, 3) and c.dtype == torch.int32
+    assert pv.shape == (0,) and pv.dtype == torch.int64
+    c, pv = ops.voxelize_dynamic_batch([], **kw)
+    assert c.shape == (0, 4) and pv.shape == (0,)
+    order, counts = ops.pillar_segments(torch.full((3,), -1), 0)
+    assert order.shape == (0,) and counts.shape == (0,)
+    feats = ops.point_features_dynamic(torch.ones((2, 4)), torch.full((2,), -1), c, **kw)
+    assert torch.equal(feats, torch.zeros((2, 10)))
+
+
+@pytest.mark.parametrize(
+    "call, exc, match",
+    [
+        (
+            lambda: ops.voxelize_dynamic(
+                torch.zeros((4, 4), dtype=torch.float64), voxel_size=VS, pc_range=PR
+            ),
+            TypeError,
+            "points",
+        ),
+        (
+            lambda: ops.voxelize_dynamic(torch.zeros((4, 2)), voxel_size=VS, pc_range=PR),
+            ValueError,
+            "points",
+        ),
+        (
+            lambda: ops.voxelize_dynamic(
+                torch.zeros((4, 4)), voxel_size=(0.5, -1.0, 1.0), pc_range=PR
+            ),
+            ValueError,
+            "voxel_size",
+        ),
+        (
+            lambda: ops.voxelize_dynamic(
+                torch.zeros((4, 4)), voxel_size=VS, pc_range=(0, 0, 0, 0, 1, 1)
+            ),
+            ValueError,
+            "pc_range",
+        ),
+        (
+            lambda: ops.voxelize_dynamic(
+                torch.zeros((4, 4)), voxel_size=(1e-7,) * 3, pc_range=(0, 0, 0, 90, 90, 90)
+            ),
+            ValueError,
+            "voxel_size",
+        ),
+        (
+            lambda: ops.voxelize_dynamic_batch(
+                [torch.zeros((3, 4)), torch.zeros((3, 5))], voxel_size=VS, pc_range=PR
+            ),
+            ValueError,
+            r"clouds\[1\]",
+        ),
+        (
+            lambda: ops.voxelize_dynamic_batch(torch.zeros((3, 4)), voxel_size=VS, pc_range=PR),
+            TypeError,
+            "clouds",
+        ),
+        (lambda: ops.pillar_segments(torch.tensor([0, 3]), 3), ValueError, "point_voxel"),
+        (lambda: ops.pillar_segments(torch.tensor([0, -2]), 3), ValueError, "point_voxel"),
+        (lambda: ops.pillar_segments_torch(torch.tensor([0, 3]), 3), ValueError, "point_voxel"),
+        (
+            lambda: ops.pillar_segments(torch.tensor([0, 1], dtype=torch.int32), 3),
+            TypeError,
+            "point_voxel",
+        ),
+        (lambda: ops.pillar_segments(torch.tensor([0]), -1), ValueError, "num_voxels"),
+        (lambda: ops.pillar_segments(torch.tensor([0]), 1.0), TypeError, "num_voxels"),
+        (
+            lambda: ops.point_features_dynamic(
+                torch.zeros((2, 4)),
+                torch.zeros(3, dtype=torch.int64),
+                torch.zeros((1, 3), dtype=torch.int32),
+                voxel_size=VS,
+                pc_range=PR,
+            ),
+            ValueError,
+            "point_voxel",
+        ),
+        (
+            lambda: ops.point_features_dynamic(
+                torch.zeros((2, 4)),
+                torch.tensor([0, 1]),
+                torch.zeros((1, 3), dtype=torch.int32),
+                voxel_size=VS,
+                pc_range=PR,
+            ),
+            ValueError,
+            "point_voxel",
+        ),
+        (
+            lambda: ops.point_features_dynamic(
+                torch.zeros((2, 4)),
+                torch.tensor([0, 0]),
+                torch.zeros((1, 2), dtype=torch.int32),
+                voxel_size=VS,
+                pc_range=PR,
+            ),
+            ValueError,
+            "coords",
+        ),
+        (
+            lambda: ops.point_features_dynamic(
+                torch.zeros((2, 4)),
+                torch.tensor([0, 0]),
+                torch.zeros((1, 3), dtype=torch.int64),
+                voxel_size=VS,
+                pc_range=PR,
+            ),
+            TypeError,
+            "coords",
+        ),
+    ],
+)
+def test_dynamic_bad_input_names_the_argument(call, exc, match):
+    with pytest.raises(exc, match=match):
+        call()
+
+
+@pytest.mark.skipif(_spconv() is None, reason="spconv is not installed (pip install riskmm[bench])")
+@given(clouds())
+def test_voxelize_dynamic_coords_equal_spconv(points):
+    finite = np.ascontiguousarray(points[np.isfinite(points).all(1)])
+    gen = _spconv()(
+        vsize_xyz=list(VS),
+        coors_range_xyz=list(PR),
+        num_point_features=finite.shape[1],
+        max_num_voxels=10**5,
+        max_num_points_per_voxel=1,
+    )
+    _, expect, _ = gen(torch.from_numpy(finite))
+    coords, _ = ops.voxelize_dynamic(torch.from_numpy(points), voxel_size=VS, pc_range=PR)
+    assert torch.equal(coords, expect)
+
+
+@pytest.mark.skipif(_spconv() is None, reason="spconv is not installed (pip install riskmm[bench])")
+def test_voxelize_dynamic_coords_equal_spconv_on_a_lidar_sized_cloud():
+    pts = _sweep(100_000, 2)
+    vs, pr = [0.16, 0.16, 4.0], [-70.4, -40.0, -3.0, 70.4, 40.0, 1.0]
+    _, expect, _ = _spconv()(vs, pr, 4, 10**6, 1)(torch.from_numpy(pts))
+    coords, pv = ops.voxelize_dynamic(torch.from_numpy(pts), voxel_size=vs, pc_range=pr)
+    assert torch.equal(coords, expect) and int((pv >= 0).sum()) > 80_000

@@ -29,6 +29,27 @@ def pillar_point_features(
     voxel_size: tuple[float, float, float],
     pc_range: tuple[float, float, float, float, float, float],
 ) -> npt.NDArray[np.float32]: ...
+def voxelize_dynamic(
+    points: npt.NDArray[np.float32],
+    voxel_size: tuple[float, float, float],
+    pc_range: tuple[float, float, float, float, float, float],
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int64]]: ...
+def voxelize_dynamic_batch(
+    clouds: list[npt.NDArray[np.float32]],
+    voxel_size: tuple[float, float, float],
+    pc_range: tuple[float, float, float, float, float, float],
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int64]]: ...
+def pillar_segments(
+    point_voxel: npt.NDArray[np.int64], num_voxels: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
+def point_features_dynamic(
+    points: npt.NDArray[np.float32],
+    point_voxel: npt.NDArray[np.int64],
+    coords: npt.NDArray[np.int32],
+    voxel_size: tuple[float, float, float],
+    pc_range: tuple[float, float, float, float, float, float],
+) -> npt.NDArray[np.float32]: ...
+def num_threads() -> int: ...
 
 # ---- geometry ----
 def box_iou_bev(

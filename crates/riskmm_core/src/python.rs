@@ -12,11 +12,13 @@ use numpy::{
 };
 use pyo3::exceptions::{PyMemoryError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
 use std::sync::{Arc, Mutex};
 
 use crate::error::Error;
 use crate::lidar;
+use crate::voxel::dynamic::{self as dynvox, DynamicVoxels};
 use crate::voxel::{self, VoxelConfig, Voxels};
 
 impl From<Error> for PyErr {
@@ -33,9 +35,13 @@ impl From<Error> for PyErr {
 ///
 /// rayon's global pool does not survive `fork()`: the child inherits a registry whose worker
 /// threads do not exist, and its first parallel call waits forever (torch's DataLoader forks its
-/// workers). So the ops run in a pool of ours, rebuilt whenever the process id changes. Its size
-/// follows rayon's default (`RAYON_NUM_THREADS`, else the number of CPUs).
-fn pool() -> PyResult<Arc<rayon::ThreadPool>> {
+/// workers). So the ops run in a pool of ours, rebuilt whenever the process id changes.
+///
+/// Its size ([`pool_size`]): `RISKMM_NUM_THREADS` if set (> 0); else, inside a torch DataLoader
+/// worker, the worker's share of the cores, `max(1, cores / num_workers)` (so N workers together
+/// use the machine once instead of N times over); else `cores`. `cores` is `RAYON_NUM_THREADS` if
+/// set, else the CPUs this process may run on.
+fn pool(py: Python<'_>) -> PyResult<Arc<rayon::ThreadPool>> {
     static POOL: Mutex<Option<(u32, Arc<rayon::ThreadPool>)>> = Mutex::new(None);
     let pid = std::process::id();
     let mut guard = POOL.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
@@ -50,17 +56,60 @@ fn pool() -> PyResult<Arc<rayon::ThreadPool>> {
         std::mem::forget(stale);
     }
     let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(pool_size(py))
         .thread_name(|i| format!("riskmm-{i}"))
         .build()
-        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(format!("thread pool: {e}")))?;
+        .map_err(|e| Error::OutOfMemory(format!("cannot start the thread pool: {e}")))?;
     let pool = Arc::new(pool);
     *guard = Some((pid, Arc::clone(&pool)));
     Ok(pool)
 }
 
+/// A positive integer from the environment variable `name`, if set and valid.
+fn env_threads(name: &str) -> Option<usize> {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok())
+        .filter(|&n| n > 0)
+}
+
+/// `num_workers` of the torch DataLoader worker this process is, if it is one. Asks torch only
+/// if the process has already imported it (never imports it); any failure counts as "not a
+/// worker".
+fn dataloader_workers(py: Python<'_>) -> Option<usize> {
+    let modules = py.import("sys").ok()?.getattr("modules").ok()?;
+    let modules = modules.cast_into::<PyDict>().ok()?;
+    let data = modules.get_item("torch.utils.data").ok()??;
+    let info = data.getattr("get_worker_info").ok()?.call0().ok()?;
+    if info.is_none() {
+        return None;
+    }
+    info.getattr("num_workers").ok()?.extract::<usize>().ok()
+}
+
+/// The pool size of this process (see [`pool`]).
+fn pool_size(py: Python<'_>) -> usize {
+    if let Some(n) = env_threads("RISKMM_NUM_THREADS") {
+        return n;
+    }
+    let cores = env_threads("RAYON_NUM_THREADS")
+        .or_else(|| std::thread::available_parallelism().ok().map(|n| n.get()))
+        .unwrap_or(1);
+    match dataloader_workers(py) {
+        Some(w) if w > 0 => (cores / w).max(1),
+        _ => cores,
+    }
+}
+
+/// num_threads() -> the size of the ops' thread pool in this process (builds it if needed).
+#[pyfunction]
+fn num_threads(py: Python<'_>) -> PyResult<usize> {
+    Ok(pool(py)?.current_num_threads())
+}
+
 /// Runs `f` with the GIL released, inside [`pool`], and maps its error to a Python exception.
 fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> crate::Result<T> + Send) -> PyResult<T> {
-    let pool = pool()?;
+    let pool = pool(py)?;
     Ok(py.detach(|| pool.install(f))?)
 }
 
@@ -74,8 +123,10 @@ fn owned<T: numpy::Element + Copy, D: numpy::ndarray::Dimension>(
     }
 }
 
+/// A result buffer that does not match its shape. Cannot happen (the core sizes its outputs),
+/// but is reported through the error enum like everything else rather than unwrapped.
 fn shape_err(arg: &'static str, e: impl std::fmt::Display) -> PyErr {
-    PyValueError::new_err(format!("{arg}: {e}"))
+    Error::invalid(arg, format!("result shape: {e}")).into()
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -131,10 +182,14 @@ fn voxelize_batch<'py>(
     let cfg = VoxelConfig::new(voxel_size, pc_range, max_points, max_voxels)?;
     let f = clouds.first().map_or(4, |c| c.shape()[1]);
     if let Some((i, c)) = clouds.iter().enumerate().find(|(_, c)| c.shape()[1] != f) {
-        return Err(PyValueError::new_err(format!(
-            "clouds[{i}]: has {} features, clouds[0] has {f}",
-            c.shape()[1]
-        )));
+        return Err(Error::invalid(
+            "clouds",
+            format!(
+                "clouds[{i}] has {} features, clouds[0] has {f}",
+                c.shape()[1]
+            ),
+        )
+        .into());
     }
     let owned: Vec<Vec<f32>> = clouds.iter().map(owned).collect();
     let v = detached(py, || {
@@ -169,16 +224,121 @@ fn pillar_point_features<'py>(
     Ok(out.into_pyarray(py))
 }
 
+// ---- dynamic voxels ----
+
+type DynamicArrays<'py> = (Bound<'py, PyArray2<i32>>, Bound<'py, PyArray1<i64>>);
+
+fn dynamic_to_py(
+    py: Python<'_>,
+    v: DynamicVoxels,
+    coord_cols: usize,
+) -> PyResult<DynamicArrays<'_>> {
+    let coords = Array2::from_shape_vec((v.num_voxels, coord_cols), v.coords)
+        .map_err(|e| shape_err("coords", e))?;
+    Ok((
+        coords.into_pyarray(py),
+        Array1::from_vec(v.point_voxel).into_pyarray(py),
+    ))
+}
+
+/// voxelize_dynamic(points [N, F] f32, voxel_size, pc_range)
+///   -> (coords [M, 3] i32 (z, y, x), point_voxel [N] i64)
+#[pyfunction]
+fn voxelize_dynamic<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f32>,
+    voxel_size: [f32; 3],
+    pc_range: [f32; 6],
+) -> PyResult<DynamicArrays<'py>> {
+    let cfg = VoxelConfig::dynamic(voxel_size, pc_range)?;
+    let f = points.shape()[1];
+    let pts = owned(&points);
+    let v = detached(py, || dynvox::voxelize_dynamic(&pts, f, &cfg))?;
+    dynamic_to_py(py, v, 3)
+}
+
+/// voxelize_dynamic_batch(clouds: list of [N_b, F] f32, voxel_size, pc_range)
+///   -> (coords [M, 4] i32 (cloud, z, y, x), point_voxel [ΣN_b] i64)
+#[pyfunction]
+fn voxelize_dynamic_batch<'py>(
+    py: Python<'py>,
+    clouds: Vec<PyReadonlyArray2<'py, f32>>,
+    voxel_size: [f32; 3],
+    pc_range: [f32; 6],
+) -> PyResult<DynamicArrays<'py>> {
+    let cfg = VoxelConfig::dynamic(voxel_size, pc_range)?;
+    let f = clouds.first().map_or(4, |c| c.shape()[1]);
+    if let Some((i, c)) = clouds.iter().enumerate().find(|(_, c)| c.shape()[1] != f) {
+        return Err(Error::invalid(
+            "clouds",
+            format!(
+                "clouds[{i}] has {} features, clouds[0] has {f}",
+                c.shape()[1]
+            ),
+        )
+        .into());
+    }
+    let owned: Vec<Vec<f32>> = clouds.iter().map(owned).collect();
+    let v = detached(py, || {
+        let refs: Vec<&[f32]> = owned.iter().map(|c| c.as_slice()).collect();
+        dynvox::voxelize_dynamic_batch(&refs, f, &cfg)
+    })?;
+    dynamic_to_py(py, v, 4)
+}
+
+type SegmentArrays<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
+
+/// pillar_segments(point_voxel [N] i64, num_voxels) -> (order [N'] i64, counts [M] i64)
+#[pyfunction]
+fn pillar_segments<'py>(
+    py: Python<'py>,
+    point_voxel: PyReadonlyArray1<'py, i64>,
+    num_voxels: usize,
+) -> PyResult<SegmentArrays<'py>> {
+    let pv = owned(&point_voxel);
+    let s = detached(py, || dynvox::pillar_segments(&pv, num_voxels))?;
+    Ok((
+        Array1::from_vec(s.order).into_pyarray(py),
+        Array1::from_vec(s.counts).into_pyarray(py),
+    ))
+}
+
+/// point_features_dynamic(points [N, F] f32, point_voxel [N] i64, coords [M, 3|4] i32,
+///   voxel_size, pc_range) -> [N, F + 6] f32
+#[pyfunction]
+fn point_features_dynamic<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f32>,
+    point_voxel: PyReadonlyArray1<'py, i64>,
+    coords: PyReadonlyArray2<'py, i32>,
+    voxel_size: [f32; 3],
+    pc_range: [f32; 6],
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let cfg = VoxelConfig::dynamic(voxel_size, pc_range)?;
+    let [n, f] = [points.shape()[0], points.shape()[1]];
+    let cols = coords.shape()[1];
+    let (pts, pv, crd) = (owned(&points), owned(&point_voxel), owned(&coords));
+    let out = detached(py, || {
+        dynvox::point_features_dynamic(&pts, f, &pv, &crd, cols, &cfg)
+    })?;
+    let out = Array2::from_shape_vec((n, f + 6), out).map_err(|e| shape_err("points", e))?;
+    Ok(out.into_pyarray(py))
+}
+
 // ---- geometry ----
 // Boxes arrive as float64 `[K, 5]` rows (x, y, length, width, yaw); the Python wrapper converts
 // float32 input. Every call copies its inputs before the GIL is released.
 
 fn box_rows(arg: &'static str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<f64>> {
     if a.shape()[1] != crate::geometry::BOX_DIM {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected shape [K, 5] (x, y, length, width, yaw), got {:?}",
-            a.shape()
-        )));
+        return Err(Error::invalid(
+            arg,
+            format!(
+                "expected shape [K, 5] (x, y, length, width, yaw), got {:?}",
+                a.shape()
+            ),
+        )
+        .into());
     }
     Ok(owned(a))
 }
@@ -260,10 +420,11 @@ fn time_to_collision<'py>(
 ) -> PyResult<TtcArrays<'py>> {
     let [b, t, c] = [ego.shape()[0], ego.shape()[1], ego.shape()[2]];
     if c != 3 {
-        return Err(PyValueError::new_err(format!(
-            "ego: expected shape [B, T, 3], got {:?}",
-            ego.shape()
-        )));
+        return Err(Error::invalid(
+            "ego",
+            format!("expected shape [B, T, 3], got {:?}", ego.shape()),
+        )
+        .into());
     }
     let n = agents.shape()[1];
     let dims = crate::geometry::TtcDims {
@@ -312,16 +473,18 @@ fn raycast_lidar<'py>(
     seed: u64,
 ) -> PyResult<ScanArrays<'py>> {
     if sensor_to_world.shape() != [4, 4] {
-        return Err(PyValueError::new_err(format!(
-            "sensor_to_world: expected shape [4, 4], got {:?}",
-            sensor_to_world.shape()
-        )));
+        return Err(Error::invalid(
+            "sensor_to_world",
+            format!("expected shape [4, 4], got {:?}", sensor_to_world.shape()),
+        )
+        .into());
     }
     if boxes.shape()[1] != lidar::BOX_COLS {
-        return Err(PyValueError::new_err(format!(
-            "boxes: expected shape [K, 7], got {:?}",
-            boxes.shape()
-        )));
+        return Err(Error::invalid(
+            "boxes",
+            format!("expected shape [K, 7], got {:?}", boxes.shape()),
+        )
+        .into());
     }
     let m = owned(&sensor_to_world);
     let mut pose = [0.0f64; 16];
@@ -383,9 +546,7 @@ fn mpc_dims<T: numpy::Element>(
 ) -> PyResult<(usize, usize)> {
     let (xs, qs) = (x0.shape(), q.shape());
     if xs.len() != 2 || qs.len() != 4 {
-        return Err(PyValueError::new_err(
-            "Q: expected x0 [B, 4] and Q [B, T, 4, 4]",
-        ));
+        return Err(Error::invalid("Q", "expected x0 [B, 4] and Q [B, T, 4, 4]").into());
     }
     Ok((xs[0], qs[1]))
 }
@@ -644,6 +805,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(voxelize, m)?)?;
     m.add_function(wrap_pyfunction!(voxelize_batch, m)?)?;
     m.add_function(wrap_pyfunction!(pillar_point_features, m)?)?;
+    m.add_function(wrap_pyfunction!(voxelize_dynamic, m)?)?;
+    m.add_function(wrap_pyfunction!(voxelize_dynamic_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(pillar_segments, m)?)?;
+    m.add_function(wrap_pyfunction!(point_features_dynamic, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     // (each op family registers its functions below this line)
     m.add_function(wrap_pyfunction!(box_iou_bev, m)?)?;
     m.add_function(wrap_pyfunction!(boxes_overlap, m)?)?;

@@ -17,6 +17,11 @@
 //! index, one ordered pass that numbers voxels and slots (the only inherently sequential part; it
 //! touches one integer table per point), and a parallel scatter of the point rows into the
 //! `[M, P, F]` output, which is allocated for the `M` voxels found and never for `max_voxels`.
+//!
+//! The dynamic (unpadded) voxelisation of DESIGN §3 `voxelize_dynamic`, and the per-point ops on
+//! its output, live in [`dynamic`].
+
+pub mod dynamic;
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -26,12 +31,15 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 
 /// Sentinel for "this point is dropped" in the per-point index buffer.
-const DROPPED: u64 = u64::MAX;
+pub(crate) const DROPPED: u64 = u64::MAX;
 /// Grids with at most this many cells use a dense per-thread lookup table (4 bytes a cell);
 /// larger ones fall back to a hash map.
 const DENSE_TABLE_MAX_CELLS: u64 = 1 << 24;
+/// Largest grid (cells in all) accepted: linear cell indices must fit an `i64` (the dynamic
+/// voxeliser keeps them in its `i64` output buffer between its passes).
+const MAX_CELLS: u64 = 1 << 62;
 /// Minimum points per rayon task in the per-point passes.
-const MIN_POINTS_PER_TASK: usize = 8192;
+pub(crate) const MIN_POINTS_PER_TASK: usize = 8192;
 
 /// The voxel grid and capacity limits. Build it with [`VoxelConfig::new`], which validates.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,46 +63,12 @@ impl VoxelConfig {
         max_points: usize,
         max_voxels: usize,
     ) -> Result<Self> {
-        if voxel_size.iter().any(|s| !s.is_finite() || *s <= 0.0) {
-            return Err(Error::invalid(
-                "voxel_size",
-                format!("every voxel size must be finite and > 0, got {voxel_size:?}"),
-            ));
-        }
-        if pc_range.iter().any(|r| !r.is_finite()) {
-            return Err(Error::invalid(
-                "pc_range",
-                format!("the range must be finite, got {pc_range:?}"),
-            ));
-        }
-        for axis in 0..3 {
-            if pc_range[axis + 3] <= pc_range[axis] {
-                return Err(Error::invalid(
-                    "pc_range",
-                    format!(
-                        "max must exceed min on every axis (x_min, y_min, z_min, x_max, y_max, z_max), got {pc_range:?}"
-                    ),
-                ));
-            }
-        }
+        let grid = grid_of(voxel_size, pc_range)?;
         if max_points < 1 {
             return Err(Error::invalid("max_points", "must be at least 1"));
         }
         if max_voxels < 1 {
             return Err(Error::invalid("max_voxels", "must be at least 1"));
-        }
-        let mut grid = [0u64; 3];
-        for axis in 0..3 {
-            let g = ((pc_range[axis + 3] - pc_range[axis]) / voxel_size[axis]).round();
-            if !(1.0..=1.0e9).contains(&g) {
-                return Err(Error::invalid(
-                    "voxel_size",
-                    format!(
-                        "the grid along axis {axis} would have {g} cells; it needs between 1 and 1e9"
-                    ),
-                ));
-            }
-            grid[axis] = g as u64;
         }
         Ok(Self {
             voxel_size,
@@ -105,50 +79,121 @@ impl VoxelConfig {
         })
     }
 
+    /// The grid alone, without caps (every in-grid point is kept, any number of voxels): the
+    /// configuration of the dynamic voxeliser and of the point-feature ops.
+    pub fn dynamic(voxel_size: [f32; 3], pc_range: [f32; 6]) -> Result<Self> {
+        Ok(Self {
+            voxel_size,
+            pc_range,
+            max_points: usize::MAX,
+            max_voxels: usize::MAX,
+            grid: grid_of(voxel_size, pc_range)?,
+        })
+    }
+
     /// Grid size (x, y, z) in cells.
     pub fn grid_size(&self) -> [u64; 3] {
         self.grid
     }
 
-    fn num_cells(&self) -> u64 {
+    /// Cells in the grid (≤ 2^62, checked by the constructors).
+    pub(crate) fn num_cells(&self) -> u64 {
         self.grid[0] * self.grid[1] * self.grid[2]
     }
 
-    /// Linear cell index `(z·gy + y)·gx + x` of one point, or `DROPPED`.
+    /// Whether the grid is small enough for the dense per-thread cell table.
+    pub(crate) fn dense(&self) -> bool {
+        self.num_cells() <= DENSE_TABLE_MAX_CELLS
+    }
+
+    /// Linear cell index `(z·gy + y)·gx + x` of one point as `i64`, or −1 for a dropped point
+    /// (outside the grid, or a non-finite feature: NaN fails the range tests, ±inf lands
+    /// outside). No branches: all three axes are computed and the result selected at the end,
+    /// so clouds where many points fall outside the grid cost no mispredictions.
     #[inline(always)]
-    fn cell_of(&self, p: &[f32]) -> u64 {
-        // Non-finite x, y or z fail the range test below (NaN compares false, ±inf lands
-        // outside), so only the extra features need an explicit check.
-        if p[3..].iter().any(|v| !v.is_finite()) {
-            return DROPPED;
-        }
-        let mut c = [0u64; 3];
-        for axis in 0..3 {
+    pub(crate) fn cell_index(&self, p: &[f32]) -> i64 {
+        let finite = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
+        let mut inside = finite;
+        let mut c = [0i64; 3];
+        for (axis, ca) in c.iter_mut().enumerate() {
             let q = (p[axis] - self.pc_range[axis]) / self.voxel_size[axis];
+            let g = self.grid[axis] as i64;
             // floor(q) >= 0 iff q >= 0, floor(q) < g iff q < g (g an integer), and for q >= 0
-            // truncation is floor: same cells as spconv's floor without calling floorf (a libm
-            // call on baseline x86-64, which dominated this pass).
-            if !(q >= 0.0 && q < self.grid[axis] as f32) {
-                return DROPPED;
-            }
-            c[axis] = q as u64;
-            // f32 rounding can put `f` at exactly `grid` for huge grids; stay inside.
-            if c[axis] >= self.grid[axis] {
-                return DROPPED;
-            }
+            // truncation is floor: spconv's cells without calling floorf (a libm call on
+            // baseline x86-64). NaN fails both tests.
+            inside &= (q >= 0.0) & (q < g as f32);
+            // Saturating cast, clamped into the grid so the index below never overflows; the
+            // value only matters when `inside`.
+            *ca = (q as i64).clamp(0, g - 1);
         }
-        (c[2] * self.grid[1] + c[1]) * self.grid[0] + c[0]
+        let lin = (c[2] * self.grid[1] as i64 + c[1]) * self.grid[0] as i64 + c[0];
+        if inside {
+            lin
+        } else {
+            -1
+        }
     }
 
     /// `(z, y, x)` of a linear cell index.
     #[inline(always)]
-    fn zyx_of(&self, lin: u64) -> [i32; 3] {
+    pub(crate) fn zyx_of(&self, lin: u64) -> [i32; 3] {
         let x = lin % self.grid[0];
         let yz = lin / self.grid[0];
         let y = yz % self.grid[1];
         let z = yz / self.grid[1];
         [z as i32, y as i32, x as i32]
     }
+}
+
+/// Validates the grid arguments and derives the grid size per axis; the product of the three is
+/// checked too (a huge grid is a `ValueError`, never an overflow).
+fn grid_of(voxel_size: [f32; 3], pc_range: [f32; 6]) -> Result<[u64; 3]> {
+    if voxel_size.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+        return Err(Error::invalid(
+            "voxel_size",
+            format!("every voxel size must be finite and > 0, got {voxel_size:?}"),
+        ));
+    }
+    if pc_range.iter().any(|r| !r.is_finite()) {
+        return Err(Error::invalid(
+            "pc_range",
+            format!("the range must be finite, got {pc_range:?}"),
+        ));
+    }
+    for axis in 0..3 {
+        if pc_range[axis + 3] <= pc_range[axis] {
+            return Err(Error::invalid(
+                "pc_range",
+                format!(
+                    "max must exceed min on every axis (x_min, y_min, z_min, x_max, y_max, z_max), got {pc_range:?}"
+                ),
+            ));
+        }
+    }
+    let mut grid = [0u64; 3];
+    for axis in 0..3 {
+        let g = ((pc_range[axis + 3] - pc_range[axis]) / voxel_size[axis]).round();
+        if !(1.0..=1.0e9).contains(&g) {
+            return Err(Error::invalid(
+                "voxel_size",
+                format!(
+                    "the grid along axis {axis} would have {g} cells; it needs between 1 and 1e9"
+                ),
+            ));
+        }
+        grid[axis] = g as u64;
+    }
+    let cells = grid[0]
+        .checked_mul(grid[1])
+        .and_then(|c| c.checked_mul(grid[2]))
+        .filter(|&c| c <= MAX_CELLS);
+    if cells.is_none() {
+        return Err(Error::invalid(
+            "voxel_size",
+            format!("the grid {grid:?} (x, y, z) has more than 2^62 cells"),
+        ));
+    }
+    Ok(grid)
 }
 
 /// Result of voxelising one cloud (or a batch): row-major buffers.
@@ -181,7 +226,46 @@ thread_local! {
     static DENSE_TABLE: RefCell<Vec<i32>> = const { RefCell::new(Vec::new()) };
 }
 
-fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
+/// Runs `f` with this thread's dense cell table, at least `cells` long and all −1; `f` must
+/// leave every entry it set back at −1. No rayon call may happen inside `f` (a work-stealing
+/// worker could otherwise re-enter the borrow).
+pub(crate) fn with_dense_table<R>(cells: usize, f: impl FnOnce(&mut [i32]) -> R) -> Result<R> {
+    DENSE_TABLE.with(|t| {
+        let mut table = t.borrow_mut();
+        if table.len() < cells {
+            let extra = cells - table.len();
+            table.try_reserve_exact(extra).map_err(|_| {
+                Error::OutOfMemory(format!("cannot allocate a cell table of {cells} entries"))
+            })?;
+            table.resize(cells, -1);
+        }
+        Ok(f(&mut table[..cells]))
+    })
+}
+
+/// An empty `Vec` with room for `n` values, or `OutOfMemory` (capacity overflow included)
+/// instead of an abort.
+pub(crate) fn try_with_capacity<T>(n: usize, what: &str) -> Result<Vec<T>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| {
+        Error::OutOfMemory(format!(
+            "cannot allocate {n} values of {} bytes for {what}",
+            std::mem::size_of::<T>()
+        ))
+    })?;
+    Ok(v)
+}
+
+/// `a · b` or `OutOfMemory` naming what the product sizes (an output that large cannot exist).
+pub(crate) fn size_mul(a: usize, b: usize, what: &str) -> Result<usize> {
+    a.checked_mul(b).ok_or_else(|| {
+        Error::OutOfMemory(format!(
+            "{what}: {a} × {b} elements overflow the address space"
+        ))
+    })
+}
+
+pub(crate) fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
     if num_features < 3 {
         return Err(Error::invalid(
             "points",
@@ -237,7 +321,9 @@ fn place(
     cfg: &VoxelConfig,
     table: &mut impl CellTable,
 ) {
-    let p_max = cfg.max_points as u64;
+    // num_points is int32, so no voxel holds more than i32::MAX points whatever max_points says.
+    let p_max = cfg.max_points.min(i32::MAX as usize) as u64;
+    let stride = cfg.max_points as u64;
     for d in dest.iter_mut() {
         if *d == DROPPED {
             continue;
@@ -259,7 +345,9 @@ fn place(
         let n = counts[v] as u64;
         if n < p_max {
             counts[v] += 1;
-            *d = v as u64 * p_max + n;
+            // Wraps only when M·P overflows, and then the M·P·F output is refused (OutOfMemory)
+            // before `dest` is used.
+            *d = (v as u64).wrapping_mul(stride).wrapping_add(n);
         } else {
             *d = DROPPED;
         }
@@ -267,55 +355,54 @@ fn place(
 }
 
 /// Pass 1 (parallel) and pass 2 (ordered) for one cloud.
-fn assign(points: &[f32], num_features: usize, cfg: &VoxelConfig) -> Assignment {
+fn assign(points: &[f32], num_features: usize, cfg: &VoxelConfig) -> Result<Assignment> {
     // Pass 1: linear cell per point, in parallel.
-    let mut dest: Vec<u64> = Vec::with_capacity(points.len() / num_features);
+    let mut dest: Vec<u64> = try_with_capacity(points.len() / num_features, "point cells")?;
     points
         .par_chunks_exact(num_features)
         .with_min_len(MIN_POINTS_PER_TASK)
-        .map(|p| cfg.cell_of(p))
+        .map(|p| match cfg.cell_index(p) {
+            c if c >= 0 => c as u64,
+            _ => DROPPED,
+        })
         .collect_into_vec(&mut dest);
 
     // Pass 2: number voxels in order of first appearance and give each point its slot. `dest`
-    // is overwritten in place: cell index in, destination row (voxel · P + slot) out.
-    let mut cells: Vec<u64> = Vec::new();
-    let mut counts: Vec<i32> = Vec::new();
-    if cfg.num_cells() <= DENSE_TABLE_MAX_CELLS {
-        DENSE_TABLE.with(|t| {
-            // No rayon call happens while the table is borrowed, so a work-stealing rayon
-            // worker can never re-enter this borrow.
-            let mut table = t.borrow_mut();
-            let n = cfg.num_cells() as usize;
-            if table.len() < n {
-                table.resize(n, -1);
-            }
-            let mut dense = DenseTable(&mut table[..n]);
+    // is overwritten in place: cell index in, destination row (voxel · P + slot) out. The
+    // per-voxel lists grow with the voxels found (at most min(N, max_voxels, cells)).
+    let cap = dest.len().min(cfg.max_voxels) as u64;
+    let cap = cap.min(cfg.num_cells()) as usize;
+    let mut cells: Vec<u64> = try_with_capacity(cap, "voxel cells")?;
+    let mut counts: Vec<i32> = try_with_capacity(cap, "voxel counts")?;
+    if cfg.dense() {
+        with_dense_table(cfg.num_cells() as usize, |table| {
+            let mut dense = DenseTable(table);
             place(&mut dest, &mut cells, &mut counts, cfg, &mut dense);
             for &c in &cells {
-                table[c as usize] = -1;
+                dense.0[c as usize] = -1;
             }
-        });
+        })?;
     } else {
         let mut map: HashMap<u64, usize> = HashMap::new();
         place(&mut dest, &mut cells, &mut counts, cfg, &mut map);
     }
-    Assignment {
+    Ok(Assignment {
         dest,
         cells,
         counts,
-    }
+    })
 }
 
 /// A raw output pointer shared by the parallel scatter. Every point has a distinct destination
 /// row (pass 2 hands out each (voxel, slot) once), so concurrent writes never overlap.
 #[derive(Clone, Copy)]
-struct RowPtr(*mut f32);
+pub(crate) struct RowPtr(pub(crate) *mut f32);
 unsafe impl Send for RowPtr {}
 unsafe impl Sync for RowPtr {}
 
 impl RowPtr {
     /// Through a method, so closures capture the `Sync` wrapper rather than the raw pointer.
-    fn get(self) -> *mut f32 {
+    pub(crate) fn get(self) -> *mut f32 {
         self.0
     }
 }
@@ -366,22 +453,35 @@ fn advise_huge_pages(ptr: *mut u8, len: usize) {
 #[cfg(not(target_os = "linux"))]
 fn advise_huge_pages(_ptr: *mut u8, _len: usize) {}
 
-/// A zeroed `Vec<f32>` of length `n`, or `OutOfMemory` instead of an abort.
+/// Element types whose all-zero bit pattern is the value 0 (so a zeroed allocation is a valid,
+/// zero-filled buffer of them).
+pub(crate) trait ZeroBits: Copy {}
+impl ZeroBits for f32 {}
+impl ZeroBits for i32 {}
+impl ZeroBits for i64 {}
+
+/// A zeroed `Vec<T>` of length `n`, or `OutOfMemory` instead of an abort.
 ///
 /// Uses the allocator's zeroed allocation (calloc): large buffers come as lazily zeroed pages,
-/// so the zeroing happens on first touch inside the parallel scatter instead of in one serial
-/// pass over the whole output.
-fn alloc_zeroed(n: usize, what: &str) -> Result<Vec<f32>> {
-    if n == 0 {
+/// so the zeroing happens on first touch inside the parallel pass that fills them instead of in
+/// one serial pass over the whole output.
+pub(crate) fn alloc_zeroed<T: ZeroBits>(n: usize, what: &str) -> Result<Vec<T>> {
+    if n == 0 || std::mem::size_of::<T>() == 0 {
         return Ok(Vec::new());
     }
-    let oom = || Error::OutOfMemory(format!("cannot allocate {n} floats for {what}"));
-    let layout = std::alloc::Layout::array::<f32>(n).map_err(|_| oom())?;
+    let oom = || {
+        Error::OutOfMemory(format!(
+            "cannot allocate {n} values of {} bytes for {what}",
+            std::mem::size_of::<T>()
+        ))
+    };
+    let layout = std::alloc::Layout::array::<T>(n).map_err(|_| oom())?;
     // SAFETY: `layout` has non-zero size. A non-null result is a zeroed allocation of exactly
-    // `n` f32 (all-zero bits are 0.0f32) with the global allocator's layout for `Vec<f32>`, so
-    // `from_raw_parts(ptr, n, n)` is valid and the Vec frees it with the same layout.
+    // `n` T (all-zero bits are 0 for every `ZeroBits` type) with the global allocator's layout
+    // for `Vec<T>`, so `from_raw_parts(ptr, n, n)` is valid and the Vec frees it with the same
+    // layout.
     unsafe {
-        let ptr = std::alloc::alloc_zeroed(layout) as *mut f32;
+        let ptr = std::alloc::alloc_zeroed(layout) as *mut T;
         if ptr.is_null() {
             return Err(oom());
         }
@@ -393,9 +493,12 @@ fn alloc_zeroed(n: usize, what: &str) -> Result<Vec<f32>> {
 /// Voxelises one cloud of `points.len() / num_features` points, row-major `[N, F]`.
 pub fn voxelize(points: &[f32], num_features: usize, cfg: &VoxelConfig) -> Result<Voxels> {
     check_points(points, num_features)?;
-    let a = assign(points, num_features, cfg);
+    // The padded output's row size must exist before anything is computed: a huge max_points
+    // is an OutOfMemory error, not an overflow.
+    let row = size_mul(cfg.max_points, num_features, "voxels")?;
+    let a = assign(points, num_features, cfg)?;
     let m = a.cells.len();
-    let mut voxels = alloc_zeroed(m * cfg.max_points * num_features, "voxels")?;
+    let mut voxels = alloc_zeroed(size_mul(m, row, "voxels")?, "voxels")?;
     scatter(points, num_features, &a.dest, &mut voxels);
     let coords = a.cells.iter().flat_map(|&c| cfg.zyx_of(c)).collect();
     Ok(Voxels {
@@ -414,13 +517,13 @@ pub fn voxelize_batch(clouds: &[&[f32]], num_features: usize, cfg: &VoxelConfig)
     for cloud in clouds {
         check_points(cloud, num_features)?;
     }
+    let row = size_mul(cfg.max_points, num_features, "voxels")?;
     let assignments: Vec<Assignment> = clouds
         .par_iter()
         .map(|c| assign(c, num_features, cfg))
-        .collect();
+        .collect::<Result<_>>()?;
     let m_total: usize = assignments.iter().map(|a| a.cells.len()).sum();
-    let row = cfg.max_points * num_features;
-    let mut voxels = alloc_zeroed(m_total * row, "voxels")?;
+    let mut voxels = alloc_zeroed(size_mul(m_total, row, "voxels")?, "voxels")?;
 
     // Hand each cloud its own disjoint slice of the output, then scatter all clouds at once.
     let mut parts: Vec<&mut [f32]> = Vec::with_capacity(clouds.len());
@@ -435,8 +538,8 @@ pub fn voxelize_batch(clouds: &[&[f32]], num_features: usize, cfg: &VoxelConfig)
         .zip(clouds.par_iter().zip(assignments.par_iter()))
         .for_each(|(out, (cloud, a))| scatter(cloud, num_features, &a.dest, out));
 
-    let mut coords = Vec::with_capacity(m_total * 4);
-    let mut num_points = Vec::with_capacity(m_total);
+    let mut coords = try_with_capacity(size_mul(m_total, 4, "coords")?, "coords")?;
+    let mut num_points = try_with_capacity(m_total, "num_points")?;
     for (b, a) in assignments.iter().enumerate() {
         for &c in &a.cells {
             coords.push(b as i32);
@@ -476,7 +579,8 @@ pub fn pillar_point_features(
             "needs at least 3 features (x, y, z)",
         ));
     }
-    if voxels.len() != m * max_points * num_features {
+    let row_in = size_mul(max_points, num_features, "voxels")?;
+    if Some(voxels.len()) != m.checked_mul(row_in) {
         return Err(Error::invalid(
             "voxels",
             format!(
@@ -491,7 +595,7 @@ pub fn pillar_point_features(
             format!("needs 3 (z, y, x) or 4 (batch, z, y, x) columns, got {coord_cols}"),
         ));
     }
-    if coords.len() != m * coord_cols {
+    if Some(coords.len()) != m.checked_mul(coord_cols) {
         return Err(Error::invalid(
             "coords",
             format!("has {} rows, expected M = {m}", coords.len() / coord_cols),
@@ -507,15 +611,20 @@ pub fn pillar_point_features(
         ));
     }
     let f_out = num_features + 6;
-    let mut out = alloc_zeroed(m * max_points * f_out, "pillar features")?;
+    let row_out = size_mul(max_points, f_out, "pillar features")?;
+    let mut out = alloc_zeroed(size_mul(m, row_out, "pillar features")?, "pillar features")?;
     let [vx, vy, vz] = cfg.voxel_size;
     let offset = [
         vx / 2.0 + cfg.pc_range[0],
         vy / 2.0 + cfg.pc_range[1],
         vz / 2.0 + cfg.pc_range[2],
     ];
-    out.par_chunks_mut(max_points * f_out)
-        .zip(voxels.par_chunks(max_points * num_features))
+    if out.is_empty() {
+        // M = 0 or P = 0 (chunks of length 0 do not exist).
+        return Ok(out);
+    }
+    out.par_chunks_mut(row_out)
+        .zip(voxels.par_chunks(row_in))
         .zip(num_points.par_iter().zip(coords.par_chunks(coord_cols)))
         .for_each(|((o, v), (&n, c))| {
             let n = n as usize;

@@ -12,14 +12,21 @@ Semantics are exactly those of spconv 2.x's CPU ``PointToVoxel`` on finite point
 A point with any non-finite feature is dropped (spconv leaves such points undefined). Outputs are
 sized for the ``M`` voxels found, never for ``max_voxels``.
 
+The dynamic form (``voxelize_dynamic`` / ``voxelize_dynamic_batch``, the model's input path) has
+the same grid, cell and drop rules but no padding and no caps: it returns the voxels' coords and
+each point's voxel index; ``pillar_segments`` groups the points by voxel and
+``point_features_dynamic`` gives the PointPillars features per point.
+
 CPU tensors run in Rust (``riskmm._core``, GIL released, rayon inside); tensors on other devices
-run the pure-torch twin ``voxelize_torch`` / ``pillar_point_features_torch``, which gives the same
-result and is the reference the tests hold the Rust path to.
+run the pure-torch twins (``voxelize_torch``, ``pillar_point_features_torch``,
+``voxelize_dynamic_torch``, ``pillar_segments_torch``, ``point_features_dynamic_torch``), which give
+the same result and are the references the tests hold the Rust path to.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import numpy as np
@@ -112,16 +119,7 @@ def voxelize_batch(
         ``voxels [M, P, F]``, ``coords [M, 4]`` int32 as (batch, z, y, x) with the voxels of cloud
         b after those of cloud b - 1, ``num_points [M]``.
     """
-    if isinstance(clouds, torch.Tensor | np.ndarray) or not isinstance(clouds, Sequence):
-        raise TypeError("clouds: expected a list of [N, F] float32 tensors")
-    pts = [_check_points(c, f"clouds[{i}]") for i, c in enumerate(clouds)]
-    for i, p in enumerate(pts):
-        if p.shape[1] != pts[0].shape[1]:
-            raise ValueError(
-                f"clouds[{i}]: has {p.shape[1]} features, clouds[0] has {pts[0].shape[1]}"
-            )
-        if p.device != pts[0].device:
-            raise ValueError(f"clouds[{i}]: is on {p.device}, clouds[0] on {pts[0].device}")
+    pts = _check_clouds(clouds)
     vs, pr = _config(voxel_size, pc_range)
     mp = positive_int(max_points, "max_points")
     mv = positive_int(max_voxels, "max_voxels")
@@ -278,3 +276,254 @@ def pillar_point_features_torch(
     centre = zyx.flip(1) * size + offset  # (x, y, z)
     feats = torch.cat([v, xyz - mean, xyz - centre[:, None, :]], dim=-1)
     return feats * mask
+
+
+# ------------------------------------------------------------------------------------------------
+# dynamic voxels (DESIGN §3 voxelize_dynamic): every point keeps its voxel index, no padding
+# ------------------------------------------------------------------------------------------------
+
+DynamicVoxels = tuple[torch.Tensor, torch.Tensor]
+
+
+def voxelize_dynamic(
+    points: torch.Tensor, *, voxel_size: Sequence[float], pc_range: Sequence[float]
+) -> DynamicVoxels:
+    """Assigns every point of a cloud to its voxel / pillar, without padding or caps.
+
+    The grid and cell rule are those of :func:`voxelize` (so the same points are dropped: outside
+    the grid, or any non-finite feature), and voxels are numbered in order of first appearance, so
+    ``coords`` equals spconv's ``PointToVoxel`` coords for the same cloud when its ``max_voxels``
+    is not reached.
+
+    Args:
+        points: ``[N, F]`` float32, F >= 3 (x, y, z, intensity, ...), metres, sensor frame.
+        voxel_size: (x, y, z) voxel size in metres.
+        pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) in metres.
+
+    Returns:
+        ``coords [M, 3]`` int32 as (z, y, x) and ``point_voxel [N]`` int64, the voxel (row of
+        ``coords``) of each point or -1 for a dropped point; on the device of ``points``.
+    """
+    pts = _check_points(points)
+    vs, pr = _config(voxel_size, pc_range)
+    if pts.device.type != "cpu":
+        return voxelize_dynamic_torch(pts, voxel_size=vs, pc_range=pr)
+    c, pv = _core.voxelize_dynamic(pts.detach().contiguous().numpy(), vs, pr)
+    return torch.from_numpy(c), torch.from_numpy(pv)
+
+
+def voxelize_dynamic_batch(
+    clouds: Sequence[torch.Tensor], *, voxel_size: Sequence[float], pc_range: Sequence[float]
+) -> DynamicVoxels:
+    """:func:`voxelize_dynamic` of several clouds at once (in parallel on the CPU).
+
+    Args:
+        clouds: a sequence of ``[N_b, F]`` float32 tensors, all with the same F and device.
+
+    Returns:
+        ``coords [M, 4]`` int32 as (cloud, z, y, x), the voxels of cloud b after those of cloud
+        b - 1, and ``point_voxel [ΣN_b]`` int64 for the concatenation of the clouds (in order),
+        indexing into those coords (-1 for a dropped point).
+    """
+    pts = _check_clouds(clouds)
+    vs, pr = _config(voxel_size, pc_range)
+    if not pts:
+        return torch.zeros((0, 4), dtype=torch.int32), torch.zeros((0,), dtype=torch.int64)
+    if pts[0].device.type != "cpu":
+        return _dynamic_batch_torch(pts, vs, pr)
+    arrays = [p.detach().contiguous().numpy() for p in pts]
+    c, pv = _core.voxelize_dynamic_batch(arrays, vs, pr)
+    return torch.from_numpy(c), torch.from_numpy(pv)
+
+
+def _check_clouds(clouds: object) -> list[torch.Tensor]:
+    if isinstance(clouds, torch.Tensor | np.ndarray) or not isinstance(clouds, Sequence):
+        raise TypeError("clouds: expected a list of [N, F] float32 tensors")
+    pts = [_check_points(c, f"clouds[{i}]") for i, c in enumerate(clouds)]
+    for i, p in enumerate(pts):
+        if p.shape[1] != pts[0].shape[1]:
+            raise ValueError(
+                f"clouds[{i}]: has {p.shape[1]} features, clouds[0] has {pts[0].shape[1]}"
+            )
+        if p.device != pts[0].device:
+            raise ValueError(f"clouds[{i}]: is on {p.device}, clouds[0] on {pts[0].device}")
+    return pts
+
+
+def _dynamic_batch_torch(pts, vs, pr) -> DynamicVoxels:
+    coords, pvs, m = [], [], 0
+    for b, p in enumerate(pts):
+        c, pv = voxelize_dynamic_torch(p, voxel_size=vs, pc_range=pr)
+        coords.append(torch.cat([torch.full_like(c[:, :1], b), c], dim=1))
+        pvs.append(torch.where(pv >= 0, pv + m, pv))
+        m += c.shape[0]
+    return torch.cat(coords), torch.cat(pvs)
+
+
+def voxelize_dynamic_torch(
+    points: torch.Tensor, *, voxel_size: Sequence[float], pc_range: Sequence[float]
+) -> DynamicVoxels:
+    """Pure-torch twin of :func:`voxelize_dynamic` (any device, vectorised, same result)."""
+    pts = _check_points(points).detach()
+    vs, pr = _config(voxel_size, pc_range)
+    gx, gy, gz = grid_size(vs, pr)
+    dev = pts.device
+    lo = torch.tensor(pr[:3], dtype=torch.float32, device=dev)
+    size = torch.tensor(vs, dtype=torch.float32, device=dev)
+    grid = torch.tensor([gx, gy, gz], dtype=torch.float32, device=dev)
+
+    cell = torch.floor((pts[:, :3] - lo) / size)  # [N, 3] (x, y, z)
+    inside = torch.isfinite(pts).all(1) & (cell >= 0).all(1) & (cell < grid).all(1)
+    idx = inside.nonzero().squeeze(1)  # kept points, input order
+    ci = cell[idx].long()
+    lin = (ci[:, 2] * gy + ci[:, 1]) * gx + ci[:, 0]
+    uniq, inv = torch.unique(lin, return_inverse=True)
+    u = uniq.numel()
+    # Voxel number = rank of the cell's first appearance.
+    first = torch.full((u,), idx.numel(), dtype=torch.long, device=dev)
+    first.scatter_reduce_(0, inv, torch.arange(idx.numel(), device=dev), reduce="amin")
+    order = torch.argsort(first)
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(u, device=dev)
+    point_voxel = torch.full((pts.shape[0],), -1, dtype=torch.int64, device=dev)
+    point_voxel[idx] = rank[inv]
+    cells = uniq[order]
+    coords = torch.stack([cells // (gx * gy), (cells // gx) % gy, cells % gx], dim=1)
+    return coords.to(torch.int32), point_voxel
+
+
+def _check_point_voxel(point_voxel: object, name: str = "point_voxel") -> torch.Tensor:
+    pv = as_tensor(point_voxel, name)
+    check_dtype(pv, name, torch.int64)
+    check_ndim(pv, name, 1, "[N]")
+    return pv
+
+
+def _num_voxels(num_voxels: object) -> int:
+    if isinstance(num_voxels, bool) or not isinstance(num_voxels, numbers.Integral):
+        raise TypeError(f"num_voxels: expected an int, got {type(num_voxels).__name__}")
+    if int(num_voxels) < 0:
+        raise ValueError(f"num_voxels: must be >= 0, got {int(num_voxels)}")
+    return int(num_voxels)
+
+
+def _check_voxel_range(pv: torch.Tensor, m: int) -> None:
+    if pv.numel() and bool(((pv < -1) | (pv >= m)).any()):
+        bad = pv[(pv < -1) | (pv >= m)][0].item()
+        raise ValueError(f"point_voxel: {bad} is outside -1 ..= num_voxels - 1 = {m - 1}")
+
+
+def pillar_segments(point_voxel: torch.Tensor, num_voxels: int) -> DynamicVoxels:
+    """The points grouped by voxel: a stable counting sort, O(N + M).
+
+    Args:
+        point_voxel: ``[N]`` int64 from :func:`voxelize_dynamic` (-1 = no voxel).
+        num_voxels: M (the rows of ``coords``).
+
+    Returns:
+        ``order [N']`` int64, the indices of the N' points with a voxel, sorted by voxel and in
+        input order within a voxel, and ``counts [M]`` int64, the points per voxel: voxel v's
+        points are ``order[s_v : s_v + counts[v]]`` with ``s_v = counts[:v].sum()``.
+    """
+    pv = _check_point_voxel(point_voxel)
+    m = _num_voxels(num_voxels)
+    if pv.device.type != "cpu":
+        return pillar_segments_torch(pv, m)
+    order, counts = _core.pillar_segments(pv.contiguous().numpy(), m)
+    return torch.from_numpy(order), torch.from_numpy(counts)
+
+
+def pillar_segments_torch(point_voxel: torch.Tensor, num_voxels: int) -> DynamicVoxels:
+    """Pure-torch twin of :func:`pillar_segments` (any device, same result)."""
+    pv = _check_point_voxel(point_voxel)
+    m = _num_voxels(num_voxels)
+    _check_voxel_range(pv, m)
+    idx = (pv >= 0).nonzero().squeeze(1)
+    vid = pv[idx]
+    _, perm = torch.sort(vid, stable=True)
+    return idx[perm], torch.bincount(vid, minlength=m)
+
+
+def _check_point_features_args(points, point_voxel, coords):
+    pts = _check_points(points)
+    pv = _check_point_voxel(point_voxel)
+    c = as_tensor(coords, "coords")
+    check_dtype(c, "coords", torch.int32)
+    check_ndim(c, "coords", 2, "[M, 3] or [M, 4]")
+    if c.shape[1] not in (3, 4):
+        raise ValueError(f"coords: expected shape [M, 3] or [M, 4], got {tuple(c.shape)}")
+    if pv.shape[0] != pts.shape[0]:
+        raise ValueError(f"point_voxel: has {pv.shape[0]} entries, points has {pts.shape[0]} rows")
+    for name, t in (("point_voxel", pv), ("coords", c)):
+        if t.device != pts.device:
+            raise ValueError(f"{name}: is on {t.device}, points on {pts.device}")
+    return pts, pv, c
+
+
+def point_features_dynamic(
+    points: torch.Tensor,
+    point_voxel: torch.Tensor,
+    coords: torch.Tensor,
+    *,
+    voxel_size: Sequence[float],
+    pc_range: Sequence[float],
+) -> torch.Tensor:
+    """PointPillars point features per point (the dynamic form of :func:`pillar_point_features`).
+
+    Args:
+        points: ``[N, F]`` float32 (for a batch: the concatenated clouds).
+        point_voxel: ``[N]`` int64 from :func:`voxelize_dynamic` / ``voxelize_dynamic_batch``.
+        coords: ``[M, 3]`` (z, y, x) or ``[M, 4]`` (cloud, z, y, x) int32, from the same call.
+
+    Returns:
+        ``[N, F + 6]`` float32: the F point features, ``xyz - mean(xyz of the voxel's points)``,
+        ``xyz - centre of the voxel's cell``; rows of points without a voxel are zero. With F = 4
+        the 10 channels ``[x, y, z, r, x-x̄, y-ȳ, z-z̄, x-x_c, y-y_c, z-z_c]``, equal (bit for bit
+        on the CPU) to :func:`pillar_point_features` of the same points when no voxel lost points
+        to ``max_points``. Not differentiable on the CPU path (the inputs are data); the torch twin
+        is.
+    """
+    pts, pv, c = _check_point_features_args(points, point_voxel, coords)
+    vs, pr = _config(voxel_size, pc_range)
+    if pts.device.type != "cpu":
+        return point_features_dynamic_torch(pts, pv, c, voxel_size=vs, pc_range=pr)
+    out = _core.point_features_dynamic(
+        pts.detach().contiguous().numpy(),
+        pv.contiguous().numpy(),
+        c.contiguous().numpy(),
+        vs,
+        pr,
+    )
+    return torch.from_numpy(out)
+
+
+def point_features_dynamic_torch(
+    points: torch.Tensor,
+    point_voxel: torch.Tensor,
+    coords: torch.Tensor,
+    *,
+    voxel_size: Sequence[float],
+    pc_range: Sequence[float],
+) -> torch.Tensor:
+    """Pure-torch twin of :func:`point_features_dynamic` (any device; differentiable in points;
+    the voxel means are summed in another order, so equal to rounding, not bit for bit)."""
+    pts, pv, c = _check_point_features_args(points, point_voxel, coords)
+    vs, pr = _config(voxel_size, pc_range)
+    m = c.shape[0]
+    _check_voxel_range(pv, m)
+    valid = pv >= 0
+    vid = pv.clamp(min=0)
+    xyz = pts[:, :3]
+    # where, not a 0/1 weight: a dropped point may be NaN, and NaN · 0 is NaN.
+    keep = valid[:, None]
+    xyz_kept = torch.where(keep, xyz, torch.zeros_like(xyz))
+    sums = torch.zeros((m, 3), dtype=pts.dtype, device=pts.device).index_add(0, vid, xyz_kept)
+    counts = torch.bincount(pv[valid], minlength=m).clamp(min=1).to(pts.dtype)
+    mean = sums / counts[:, None]
+    size = torch.tensor(vs, dtype=pts.dtype, device=pts.device)
+    offset = size / 2 + torch.tensor(pr[:3], dtype=pts.dtype, device=pts.device)
+    centre = c[:, -3:].flip(1).to(pts.dtype) * size + offset  # (x, y, z)
+    if m == 0:
+        mean, centre = xyz.new_zeros((1, 3)), xyz.new_zeros((1, 3))
+    feats = torch.cat([pts, xyz - mean[vid], xyz - centre[vid]], dim=1)
+    return torch.where(keep, feats, torch.zeros_like(feats))
