@@ -20,7 +20,7 @@ from riskmm.models import (
     build_fusion,
     warp_to_ego,
 )
-from riskmm.models.pillars import dynamic_pillars, point_features
+from riskmm.models.pillars import split_clouds
 
 FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
 
@@ -110,17 +110,20 @@ def test_pillar_scatter_max_equals_a_loop():
     torch.testing.assert_close(canvas, want, rtol=1e-5, atol=1e-6)
 
 
-def test_dynamic_pillars_and_point_features():
-    pts = torch.tensor([[0.5, 0.5, 0.0, 0.1], [0.7, 0.1, 1.0, 0.2], [9.0, 0.0, 0.0, 0.0]])
-    coords, pv = dynamic_pillars(
-        pts, torch.tensor([1, 1, 0]), 2, voxel_size=(1, 1, 4), pc_range=(-2, -2, -2, 2, 2, 2)
-    )
-    assert pv.tolist() == [0, 0, -1] and coords.tolist() == [[1, 0, 2, 2]]
-    f = point_features(
-        pts[:2], pv[:2], coords, voxel_size=(1, 1, 4), pc_range=(-2, -2, -2, 2, 2, 2)
-    )
-    torch.testing.assert_close(f[0, 4:7], torch.tensor([-0.1, 0.2, -0.5]))
-    torch.testing.assert_close(f[1, 7:], torch.tensor([0.2, -0.4, 1.0]))
+def test_split_clouds_and_point_order():
+    pts = torch.arange(12.0).view(6, 2)
+    parts, rows = split_clouds(pts, torch.tensor([2, 0, 2, 1, 0, 3]), torch.tensor([0, 2, 3]))
+    assert rows.tolist() == [1, 4, 0, 2, 5]
+    assert [p[:, 0].tolist() for p in parts] == [[2.0, 8.0], [0.0, 4.0], [10.0]]
+    # The canvas does not depend on the order of the points.
+    torch.manual_seed(0)
+    vfe = PillarVFE(4, voxel_size=(1.0, 1.0, 6.0), pc_range=(-4, -3, -3, 4, 3, 3)).eval()
+    p = torch.rand(80, 4) * torch.tensor([8.0, 6.0, 4.0, 1.0]) - torch.tensor([4, 3, 2, 0])
+    cloud = torch.randint(0, 3, (80,))
+    active = torch.tensor([True, True, True])
+    perm = torch.randperm(80)
+    with torch.no_grad():
+        torch.testing.assert_close(vfe(p, cloud, active)[0], vfe(p[perm], cloud[perm], active)[0])
 
 
 def test_backbone_output_stride_and_shape():

@@ -1,13 +1,15 @@
 """LiDAR feature extraction, part 1: dynamic pillars and PillarVFE (paper Sec. III-A, PointPillars).
 
 Every history cloud of every agent (cloud ``c = (b·A + a)·T_h + k``, in agent a's own frame) is cut
-into pillars of ``voxel_size`` over ``pc_range`` without padding or a point cap (dynamic
-voxelisation, DESIGN §3 ``voxelize_dynamic_batch``). Each point gets the 10 PointPillars features
+into pillars of ``voxel_size`` over ``pc_range`` without padding or a point cap
+(``ops.voxelize_dynamic_batch``, DESIGN §3). Each point gets the 10 PointPillars features
 ``[x, y, z, r, x−x̄, y−ȳ, z−z̄, x−x_c, y−y_c, z−z_c]`` (x̄ the mean of its pillar's points, x_c the
-pillar's cell centre), then a shared ``Linear(10, C) + BatchNorm1d + ReLU``; a pillar's feature is
-the max over its points (``torch.scatter_reduce`` "amax": no padded [M, 32, C] tensor is ever
-built), written to a BEV canvas per cloud ``[n_clouds, C, H_p, W_p]`` (row = y, column = x, as the
-BEV grids of ``riskmm.data.raster``).
+pillar's cell centre; ``ops.point_features_dynamic``), then a shared ``Linear(10, C) +
+BatchNorm1d + ReLU``; a pillar's feature is the max over its points, taken with
+``torch.segment_reduce`` on the points grouped by pillar (``ops.pillar_segments``, an O(N)
+counting sort), so no padded ``[M, 32, C]`` tensor is ever built. The pillars are written to a BEV
+canvas per cloud ``[n, C, H_p, W_p]`` (row = y, column = x, as the grids of
+``riskmm.data.raster``).
 
 Only the *active* clouds are encoded (agent present and history frame valid); the caller gets the
 canvases of those and their cloud indices, so the backbone never runs on empty frames.
@@ -25,94 +27,23 @@ from riskmm import ops
 N_POINT_FEATURES = 10
 
 
-def dynamic_pillars(
-    points: torch.Tensor,
-    point_cloud: torch.Tensor,
-    n_clouds: int,
-    *,
-    voxel_size: Sequence[float],
-    pc_range: Sequence[float],
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Dynamic voxelisation of a whole batch (DESIGN §3 ``voxelize_dynamic_batch``).
-
-    Args:
-        points: ``[N, F>=3]`` float32, each point in its cloud's sensor frame (m).
-        point_cloud: ``[N]`` int64 cloud index in ``0 .. n_clouds-1``.
-
-    Returns:
-        ``coords [M, 4]`` int64 as (cloud, z, y, x) and ``point_voxel [N]`` int64, the pillar of
-        each point or ``-1`` (outside the grid, non-finite, or cloud index out of range).
-
-    Uses ``riskmm.ops.voxelize_dynamic_batch`` (Rust) when the package has it; otherwise the
-    vectorised torch rule below, which is the same grid and cell rule as ``ops.voxelize``
-    (``floor((p − min) / size)`` in float32) with pillars numbered by (cloud, z, y, x).
-    """
-    op = getattr(ops, "voxelize_dynamic_batch", None)
-    if op is not None and points.device.type == "cpu":
-        counts = torch.bincount(point_cloud.clamp(0, n_clouds - 1), minlength=n_clouds)
-        order = None
-        if not bool((point_cloud[1:] >= point_cloud[:-1]).all()):
-            order = torch.argsort(point_cloud, stable=True)
-            points = points[order]
-        clouds = list(torch.split(points.contiguous(), counts.tolist()))
-        coords, pv = op(clouds, voxel_size=voxel_size, pc_range=pc_range)
-        coords, pv = coords.long(), pv.long()
-        if order is not None:
-            back = torch.empty_like(pv)
-            back[order] = pv
-            pv = back
-        return coords, pv
-    gx, gy, gz = ops.grid_size(voxel_size, pc_range)
-    dev = points.device
-    lo = torch.tensor(pc_range[:3], dtype=torch.float32, device=dev)
-    size = torch.tensor(voxel_size, dtype=torch.float32, device=dev)
-    top = torch.tensor([gx, gy, gz], dtype=torch.float32, device=dev)
-    cell = torch.floor((points[:, :3].detach() - lo) / size)  # [N, 3] (x, y, z)
-    ok = (
-        torch.isfinite(points.detach()).all(1)
-        & (cell >= 0).all(1)
-        & (cell < top).all(1)
-        & (point_cloud >= 0)
-        & (point_cloud < n_clouds)
+def split_clouds(
+    points: torch.Tensor, point_cloud: torch.Tensor, clouds: torch.Tensor
+) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The points of each cloud in ``clouds`` (ascending cloud indices), as the list
+    ``voxelize_dynamic_batch`` takes, and ``[N']`` the rows of ``points`` they came from (in the
+    order of their concatenation). Points of other clouds are left out."""
+    order = torch.argsort(point_cloud, stable=True)
+    if bool((point_cloud[1:] >= point_cloud[:-1]).all()):  # collate's layout: already grouped
+        order = torch.arange(point_cloud.numel(), device=points.device)
+    pc = point_cloud[order]
+    lo = torch.searchsorted(pc, clouds)
+    hi = torch.searchsorted(pc, clouds, right=True)
+    sizes = (hi - lo).tolist()
+    rows = torch.cat(
+        [order[a:b] for a, b in zip(lo.tolist(), hi.tolist(), strict=True)] or [order[:0]]
     )
-    ci = torch.where(ok[:, None], cell, torch.zeros_like(cell)).long()
-    key = ((point_cloud * gz + ci[:, 2]) * gy + ci[:, 1]) * gx + ci[:, 0]
-    key = torch.where(ok, key, torch.full_like(key, -1))
-    uniq, inv = torch.unique(key, return_inverse=True)
-    if uniq.numel() and uniq[0] < 0:  # dropped points sort first
-        uniq, inv = uniq[1:], inv - 1
-    coords = torch.stack(
-        [uniq // (gz * gy * gx), (uniq // (gy * gx)) % gz, (uniq // gx) % gy, uniq % gx], 1
-    )
-    return coords, inv
-
-
-def point_features(
-    points: torch.Tensor,
-    point_voxel: torch.Tensor,
-    coords: torch.Tensor,
-    *,
-    voxel_size: Sequence[float],
-    pc_range: Sequence[float],
-) -> torch.Tensor:
-    """The 10 PointPillars features per point of a dynamic voxelisation.
-
-    Args:
-        points: ``[N, 4]`` (x, y, z, intensity) float32.
-        point_voxel: ``[N]`` int64 pillar index (``>= 0``: only kept points are passed).
-        coords: ``[M, 4]`` (cloud, z, y, x).
-
-    Returns:
-        ``[N, 10]`` float32 ``[x, y, z, r, x−x̄, y−ȳ, z−z̄, x−x_c, y−y_c, z−z_c]``.
-    """
-    m = coords.shape[0]
-    xyz = points[:, :3]
-    count = torch.bincount(point_voxel, minlength=m).clamp(min=1).to(points.dtype)
-    mean = xyz.new_zeros(m, 3).index_add_(0, point_voxel, xyz) / count[:, None]
-    size = torch.tensor(voxel_size, dtype=points.dtype, device=points.device)
-    lo = torch.tensor(pc_range[:3], dtype=points.dtype, device=points.device)
-    centre = (coords[:, 1:].flip(1).to(points.dtype) + 0.5) * size + lo  # [M, 3] (x, y, z)
-    return torch.cat([points[:, :4], xyz - mean[point_voxel], xyz - centre[point_voxel]], 1)
+    return list(torch.split(points[rows], sizes)), rows
 
 
 class PillarVFE(nn.Module):
@@ -146,27 +77,22 @@ class PillarVFE(nn.Module):
     def forward(
         self, points: torch.Tensor, point_cloud: torch.Tensor, active: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        n_clouds = active.numel()
-        clouds = active.nonzero().squeeze(1)  # [n_active]
-        compact = torch.full((n_clouds,), -1, dtype=torch.long, device=active.device)
-        compact[clouds] = torch.arange(clouds.numel(), device=active.device)
-        # Points of inactive clouds (none in well-formed batches) are dropped with the rest.
-        pc = compact[point_cloud.clamp(0, n_clouds - 1)]
-        pc = torch.where((point_cloud >= 0) & (point_cloud < n_clouds), pc, -1)
-        coords, pv = dynamic_pillars(
-            points, pc, clouds.numel(), voxel_size=self.voxel_size, pc_range=self.pc_range
-        )
-        keep = pv >= 0
-        pts, pv = points[keep], pv[keep]
-        feats = point_features(pts, pv, coords, voxel_size=self.voxel_size, pc_range=self.pc_range)
-        x = torch.relu(self.norm(self.linear(feats)))  # [N', C]
-        m, c = coords.shape[0], self.out_channels
-        pillar = x.new_zeros(m, c).scatter_reduce(
-            0, pv[:, None].expand(-1, c), x, reduce="amax", include_self=False
-        )  # [M, C]
+        clouds = active.nonzero().squeeze(1)  # [n] the clouds to encode
+        n, c = clouds.numel(), self.out_channels
+        kw = dict(voxel_size=self.voxel_size, pc_range=self.pc_range)
+        parts, _ = split_clouds(points, point_cloud, clouds)
+        pts = torch.cat(parts) if parts else points[:0]
+        # coords [M, 4] (i, z, y, x) with i the index into `clouds`; pv [N'] pillar or -1.
+        coords, pv = ops.voxelize_dynamic_batch(parts, **kw)
+        m = coords.shape[0]
+        feats = ops.point_features_dynamic(pts, pv, coords, **kw)  # [N', 10]
+        order, counts = ops.pillar_segments(pv, m)  # points grouped by pillar
+        x = torch.relu(self.norm(self.linear(feats[order])))  # [N'', C]
+        pillar = torch.segment_reduce(x, "max", lengths=counts, axis=0, unsafe=True)  # [M, C]
         h, w = self.grid_shape
         # Built as [n, H, W, C] (a pillar's C values are contiguous: cheap to scatter) and
         # returned as its [n, C, H, W] view in channels_last layout, which the convs prefer.
-        canvas = x.new_zeros(clouds.numel(), h * w, c)
+        canvas = x.new_zeros(n, h * w, c)
+        coords = coords.long()
         canvas[coords[:, 0], coords[:, 2] * w + coords[:, 3]] = pillar
-        return canvas.view(clouds.numel(), h, w, c).permute(0, 3, 1, 2), clouds
+        return canvas.view(n, h, w, c).permute(0, 3, 1, 2), clouds
