@@ -205,9 +205,14 @@ def main() -> None:
         print(json.dumps(r) if args.json else _table([r]))
         return
     rows = []
-    for name, repeat in (("demo", args.repeat), ("paper", 1)):
+    # The budget is for 2 threads; 1 thread's CPU time per step is the load-robust figure.
+    for name, threads, repeat in (
+        ("demo", args.threads, args.repeat),
+        ("demo", 1, args.repeat),
+        ("paper", args.threads, 1),
+    ):
         cmd = [sys.executable, __file__, "--config", name, "--json", "--threads",
-               str(args.threads), "--repeat", str(repeat), "--agents", str(args.agents),
+               str(threads), "--repeat", str(repeat), "--agents", str(args.agents),
                "--points", str(args.points)]  # fmt: skip
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         rows.append(json.loads(out.strip().splitlines()[-1]))

@@ -1,9 +1,21 @@
 # The CPU demo: ~10 minutes of training for both stages on 2 cores (riskmm demo).
-# Why these numbers (measured on the 2-core machine; see benches/RESULTS.md "model"):
+# Budget: one stage-1 optimiser step (forward + backward + AdamW) on a batch of 2 <= 0.6 s median
+# with torch.set_num_threads(2), ~7k points per cloud (16 beams x 512 azimuths), 4 agents x 2
+# frames. Why these numbers (measured with benches/model.py; see benches/RESULTS.md "model"):
 # - 0.8 m pillars and a backbone output at stride 2 give the 1.6 m fusion / target grid
 #   (88 x 50 cells over the evaluation range); 0.4 m pillars cost ~4x the step time.
-# - 2 history frames (1 s) instead of 5: temporal fusion still has a past frame to attend to.
+# - 2 history frames (1 s) instead of 5: temporal fusion still has a past frame to attend to, and
+#   every frame is a full backbone pass (the backbone is ~45% of the step).
 # - C = 32 channels: small-channel convolutions are memory-bound here (~15 GFLOP/s).
+# - Backbone 1 extra conv per block (OpenCOOD's 3/5/8), widths 32/64/64, 32 upsampled channels
+#   each: measured on one thread (CPU time per step, the load-robust figure on this shared
+#   machine) 0.73 s with [1, 2, 2] and full-grid temporal attention, 0.62 s with [1, 1, 1] and the
+#   temporal MHSA at stride 2 (3.2 m; its output is upsampled and added to the 1.6 m latest
+#   frame), 0.58 s with [0, 1, 1]. Two threads run ~1.6x faster when the machine is quiet
+#   (0.58 s CPU -> 0.37 s wall), so [1, 1, 1] with temporal_downsample 2 (~0.4 s) leaves room for
+#   denser real clouds while keeping a conv per block.
+# - compression_ratio 2 at float16 (the defaults): 16 x 50 x 88 x 16 bit = 1.13 Mbit per agent
+#   per frame.
 data:
   history: 2
   voxel_size: [0.8, 0.8, 12.0]
@@ -12,14 +24,14 @@ data:
 model:
   channels: 32
   pfn_channels: 32
-  backbone_layers: [1, 2, 2]
+  backbone_layers: [1, 1, 1]
   backbone_strides: [2, 2, 2]
   backbone_channels: [32, 64, 64]
   upsample_strides: [1, 2, 4]
   upsample_channels: [32, 32, 32]
   backbone_out_stride: 2
   temporal_heads: 4
-  temporal_downsample: 1
+  temporal_downsample: 2
   fusion_heads: 4
   map_channels: 32
   map_heads: 4

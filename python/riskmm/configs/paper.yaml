@@ -4,6 +4,9 @@
 # - History 2 s at 2 Hz (5 frames), future 3 s at 2 Hz (6 steps).
 # - 0.4 m pillars, backbone [3, 5, 8] x [64, 128, 256] (OpenCOOD point_pillar), output at
 #   stride 2 = 0.8 m: the fusion, head and target grid.
+# - C = 64 (OpenCOOD's PointPillars width), 8 heads (8 channels each) in the temporal, fusion, map
+#   and risk attention; compression r = 2 at float16: 32 x 100 x 176 x 16 bit = 9.0 Mbit per
+#   agent per frame. One CPU step of batch 2 takes minutes (benches/RESULTS.md "model").
 # - AdamW, weight decay 0.01, cosine annealing from 2e-4 to 0.05x.
 data:
   history: 5
