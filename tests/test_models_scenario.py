@@ -340,6 +340,24 @@ def test_riskmm_stage_two_outputs_loss_detect_interpret(planner):
         assert info[0]["risk_map"].shape == (int(batch["veh_mask"][0].sum()), h, w)
 
 
+@pytest.mark.parametrize(
+    "override",
+    ["model.use_map=false", "model.risk_queries=detections", "model.temporal_downsample=2"],
+)
+def test_riskmm_variants_run_in_eval(override):
+    cfg = tiny_config(override)
+    torch.manual_seed(0)
+    model = RiskMM(cfg.model, cfg.data).eval()
+    batch = toy_batch(cfg.data, batch_size=2, agents=3, boxes=4, points_per_box=20,
+                      ground_points=100)  # fmt: skip
+    with torch.no_grad():
+        out = model(batch, stage=2)
+    assert out["plan"].shape == (int(batch["veh_mask"].sum()), 6, 3)
+    assert torch.isfinite(out["features"]).all()
+    if override == "model.use_map=false":
+        assert model.map_encoder is None and torch.equal(out["features"], out["fused"])
+
+
 def test_riskmm_has_the_design_submodules_and_checks_grids():
     cfg = tiny_config()
     model = RiskMM(cfg)
