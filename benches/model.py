@@ -209,7 +209,7 @@ def main() -> None:
     for name, threads, repeat in (
         ("demo", args.threads, args.repeat),
         ("demo", 1, args.repeat),
-        ("paper", args.threads, 1),
+        ("paper", 1, 1),  # one step (minutes on a CPU); one thread, as the load-robust figure
     ):
         cmd = [sys.executable, __file__, "--config", name, "--json", "--threads",
                str(threads), "--repeat", str(repeat), "--agents", str(args.agents),
@@ -223,7 +223,12 @@ def main() -> None:
         f"Machine: {machine()}; load average during the runs {loads} "
         f"(`python benches/model.py`). Batch: `toy_batch` with {args.agents} agents x history "
         f"frames, ~{args.points} points per cloud; loss: the stage-1 total. Peak memory = peak "
-        "RSS of the process (model, batch, activations and gradients).\n\n" + _table(rows)
+        "RSS of the process (model, batch, activations and gradients).\n\n"
+        "On a shared machine the two-thread wall time measures the other jobs more than the "
+        "model: torch's two OpenMP threads wait for each other whenever one is descheduled. The "
+        "one-thread CPU time per step is the load-robust figure; on a quiet machine two threads "
+        "take about CPU / 1.6 (observed during the demo tuning: a 0.58 s CPU step ran in 0.37 s "
+        "on two threads in a quiet moment).\n\n" + _table(rows)
     )
     if not args.no_write:
         write_section("model", body)
