@@ -411,3 +411,36 @@ def test_stage_one_overfits_two_samples():
     gt = [batch["gt_boxes"][b][batch["gt_mask"][b]][:, bev] for b in range(2)]
     ap = average_precision([d["boxes"][:, bev] for d in dets], [d["scores"] for d in dets], gt)
     assert ap >= 0.9
+
+
+def test_pillars_and_warp_put_every_agents_points_on_the_gt_boxes():
+    """The geometry chain end to end: each agent's current cloud (its own frame) → pillar canvas
+    → fusion grid → warp_to_ego lands on the GT boxes' cells in the ego frame (and would not
+    without the warp)."""
+    import torch.nn.functional as F
+
+    cfg = load_config("demo").data
+    batch = toy_batch(cfg, batch_size=1, agents=3, boxes=6, points_per_box=200, ground_points=0)
+    grid = cfg.bev_grid()
+    vfe = PillarVFE(1, voxel_size=cfg.voxel_size, pc_range=cfg.pc_range)
+    th = cfg.history
+    keep = batch["points"][:, 2] > -1.75  # box sides only (the ground is at -1.8 m)
+    pts, cloud = batch["points"][keep], batch["point_cloud"][keep]
+    current = torch.zeros(3 * th, dtype=torch.bool)
+    current[::th] = True  # frame k = 0 of each agent
+    with torch.no_grad():
+        vfe.linear.weight.fill_(0.0)
+        vfe.norm.bias.fill_(1.0)  # every pillar with a point -> 1
+        canvas, _ = vfe.eval()(pts, cloud, current)  # [3, 1, H_p, W_p]
+    hits = F.max_pool2d(canvas, 2)[None]  # [1, 3, 1, H, W]
+    assert hits.shape[-2:] == grid.shape
+    # Within 2 cells of a GT box cell: points lie on the box outline, the pillars are pooled to
+    # 1.6 m cells and the warp interpolates bilinearly, each worth up to a cell.
+    near_box = F.max_pool2d(batch["occupancy"][:, :1], 5, stride=1, padding=2)[0, 0] > 0
+    warped = warp_to_ego(hits, batch["agent_to_ego"], grid)[0, :, 0]  # [3, H, W]
+    unwarped = hits[0, :, 0]
+    on_box = (warped * near_box).sum((1, 2)) / warped.sum((1, 2))
+    off_box = (unwarped * near_box).sum((1, 2)) / unwarped.sum((1, 2))
+    assert (warped.sum((1, 2)) > 20).all()
+    assert (on_box > 0.99).all(), on_box
+    assert (off_box[1:] < 0.2).all(), off_box
