@@ -148,9 +148,10 @@ def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> d
     med = statistics.median(times)
     mid = shares[times.index(sorted(times)[len(times) // 2])]
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    passive = os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE"
     return {
         "config": name,
-        "threads": threads,
+        "threads": f"{threads} (OMP passive)" if passive else str(threads),
         "params": params,
         "clouds": n_clouds,
         "points": int(batch["points"].shape[0]),
@@ -206,15 +207,21 @@ def main() -> None:
         return
     rows = []
     # The budget is for 2 threads; 1 thread's CPU time per step is the load-robust figure.
-    for name, threads, repeat in (
-        ("demo", args.threads, args.repeat),
-        ("demo", 1, args.repeat),
-        ("paper", 1, 1),  # one step (minutes on a CPU); one thread, as the load-robust figure
+    # OMP_WAIT_POLICY=PASSIVE: idle OpenMP threads sleep instead of spinning (set before torch
+    # loads OpenMP, so per process); on a loaded machine that is what keeps two threads useful.
+    for name, threads, repeat, passive in (
+        ("demo", args.threads, args.repeat, False),
+        ("demo", args.threads, args.repeat, True),
+        ("demo", 1, args.repeat, False),
+        ("paper", 1, 1, False),  # one step (a minute on a CPU); one thread: load-robust
     ):
         cmd = [sys.executable, __file__, "--config", name, "--json", "--threads",
                str(threads), "--repeat", str(repeat), "--agents", str(args.agents),
                "--points", str(args.points)]  # fmt: skip
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        env = dict(os.environ)
+        if passive:
+            env["OMP_WAIT_POLICY"] = "PASSIVE"
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
         rows.append(json.loads(out.strip().splitlines()[-1]))
         print(_table(rows[-1:]), flush=True)
     loads = ", ".join(f"{r['load']:.1f}" for r in rows)
@@ -228,7 +235,9 @@ def main() -> None:
         "model: torch's two OpenMP threads wait for each other whenever one is descheduled. The "
         "one-thread CPU time per step is the load-robust figure; on a quiet machine two threads "
         "take about CPU / 1.6 (observed during the demo tuning: a 0.58 s CPU step ran in 0.37 s "
-        "on two threads in a quiet moment).\n\n" + _table(rows)
+        "on two threads in a quiet moment). With `OMP_WAIT_POLICY=PASSIVE` (idle threads sleep "
+        "instead of spinning) two threads stay useful under load: set it for training on a "
+        "shared machine.\n\n" + _table(rows)
     )
     if not args.no_write:
         write_section("model", body)

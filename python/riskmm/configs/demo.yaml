@@ -13,7 +13,9 @@
 #   temporal MHSA at stride 2 (3.2 m; its output is upsampled and added to the 1.6 m latest
 #   frame), 0.58 s with [0, 1, 1]. Two threads run ~1.6x faster when the machine is quiet
 #   (0.58 s CPU -> 0.37 s wall), so [1, 1, 1] with temporal_downsample 2 (~0.4 s) leaves room for
-#   denser real clouds while keeping a conv per block.
+#   denser real clouds while keeping a conv per block. On a loaded machine set
+#   OMP_WAIT_POLICY=PASSIVE (two spinning OpenMP threads measured 4.8 s a step at load 5,
+#   sleeping ones 0.9 s).
 # - compression_ratio 2 at float16 (the defaults): 16 x 50 x 88 x 16 bit = 1.13 Mbit per agent
 #   per frame.
 data:
