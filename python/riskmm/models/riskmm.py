@@ -1,0 +1,266 @@
+"""RiskMM (paper Fig. 2): the whole model, read top to bottom as the paper's stages (DESIGN §6).
+
+Scenario awareness (Sec. III-A), per sample in the ego frame at t:
+
+    points ──pillars──▶ canvas per cloud ──backbone──▶ F_l [B, A, T_h, C, H, W]
+      ──temporal_fusion──▶ F_t [B, A, C, H, W] ──compression (bits)──▶ shared features
+      ──warp_to_ego──▶ [B, A, C, H, W] ──fusion──▶ F_s [B, C, H, W] ──map_encoder──▶ F_p
+      ──detection_head / prediction_head──▶ boxes and trajectories (the auxiliary tasks)
+
+Risk recognition and planning (Sec. III-B/C, stage 2 only):
+
+    F_p ──occupancy_head──▶ O [B, T, H, W], F_p' ──flow_head──▶ flow [B, T−1, H, W, 2]
+    F_p' + vehicles ──risk_map──▶ F_r [ΣV, C], W_r [ΣV, H·W] ──cost_map──▶ Q, R, g, h
+      ──planner (MPC)──▶ plan [ΣV, 6, 3]
+
+``model.planner`` picks the planning stage: ``"mpc"`` (the above), ``"cnn"`` (CNNPlanner on F_p:
+no risk map, no cost map, no MPC) or ``"modular"`` (ModularPlanner: the model's own detections and
+predictions → hand-crafted risk field → the same MPC); ``risk_map`` and ``cost_map`` are None
+for the last two. The vehicles are the batch's ``veh_*`` (ego first, ``veh_mask`` order), so plans
+line up with ``veh_future``; with ``risk_queries == "detections"`` and the model in eval mode,
+each non-ego vehicle's risk-map query sits at the nearest detected box centre within
+``QUERY_SNAP`` m (else its GT position): the risk map then attends from what the model perceived.
+
+Training has two stages (``forward(batch, stage)``): stage 1 runs scenario awareness and its two
+auxiliary heads; stage 2 runs everything. ``loss`` returns each term the outputs allow, unweighted
+as the heads define them (the planner's terms come weighted from ``planning_loss``), and
+``"total"`` = Σ weight·term with each head's ``loss_weights``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from riskmm.config import Config, ModelConfig
+from riskmm.data.sample import SampleConfig
+from riskmm.models.backbone import BEVBackbone
+from riskmm.models.baselines import CNNPlanner, ModularPlanner
+from riskmm.models.compression import Compression
+from riskmm.models.cost_map import CostMap
+from riskmm.models.detection_head import DetectionHead
+from riskmm.models.fusion import build_fusion
+from riskmm.models.interpret import interpret
+from riskmm.models.map_encoder import MapEncoder
+from riskmm.models.occupancy_head import FlowHead, OccupancyHead
+from riskmm.models.pillars import PillarVFE
+from riskmm.models.planner import MPCPlanner, planning_loss
+from riskmm.models.prediction_head import PredictionHead
+from riskmm.models.risk_map import RiskMap
+from riskmm.models.temporal_fusion import TemporalFusion
+from riskmm.models.warp import warp_to_ego
+
+QUERY_SNAP = 2.0  # m: a detection this close to a vehicle stands in for it as a risk query
+
+
+def check_grids(config: ModelConfig, data: SampleConfig) -> None:
+    """The warp needs every agent's pillar grid to cover the evaluation range, and the backbone's
+    output (stride ``backbone_out_stride``) must be the fusion / target grid."""
+    x0, y0, x1, y1 = data.eval_range
+    pr = data.pc_range
+    if any(
+        abs(a - b) > 1e-6
+        for a, b in zip((pr[0], pr[1], pr[3], pr[4]), (x0, y0, x1, y1), strict=True)
+    ):
+        raise ValueError(
+            f"data.pc_range: its x/y extent {(pr[0], pr[1], pr[3], pr[4])} must equal "
+            f"data.eval_range {tuple(data.eval_range)} (features are warped on that grid)"
+        )
+    res = data.voxel_size[0] * config.backbone_out_stride
+    if abs(res - data.bev_resolution) > 1e-6:
+        raise ValueError(
+            f"data.bev_resolution: must equal voxel_size × backbone_out_stride = {res:g} m"
+        )
+
+
+class RiskMM(nn.Module):
+    """The RiskMM model (module docstring).
+
+    Args:
+        config: the model settings (a full :class:`riskmm.config.Config` is accepted too, and
+            then supplies ``data``).
+        data: the sample settings (grids, history length); default ``SampleConfig()`` (paper).
+
+    Submodules (DESIGN §6 names): ``pillars``, ``backbone``, ``temporal_fusion``,
+    ``compression``, ``fusion``, ``map_encoder`` (None with ``use_map`` False),
+    ``detection_head``, ``prediction_head``, ``occupancy_head``, ``flow_head``, ``risk_map``,
+    ``cost_map``, ``planner``.
+    """
+
+    def __init__(
+        self, config: ModelConfig | Config | None = None, data: SampleConfig | None = None
+    ):
+        super().__init__()
+        if isinstance(config, Config):
+            data = data or config.data
+            config = config.model
+        cfg = config or ModelConfig()
+        data = data or SampleConfig()
+        check_grids(cfg, data)
+        self.config, self.data_config = cfg, data
+        self.grid, self.map_grid = data.bev_grid(), data.map_grid()
+        c = cfg.channels
+        # --- scenario awareness ---
+        self.pillars = PillarVFE(
+            cfg.pfn_channels, voxel_size=data.voxel_size, pc_range=data.pc_range
+        )
+        self.backbone = BEVBackbone(
+            cfg.pfn_channels,
+            c,
+            layers=cfg.backbone_layers,
+            strides=cfg.backbone_strides,
+            channels=cfg.backbone_channels,
+            upsample_strides=cfg.upsample_strides,
+            upsample_channels=cfg.upsample_channels,
+            out_stride=cfg.backbone_out_stride,
+        )
+        hp, wp = self.pillars.grid_shape
+        s = cfg.backbone_out_stride
+        if (-(-hp // s), -(-wp // s)) != self.grid.shape:
+            raise ValueError(
+                f"model.backbone_out_stride: the {hp} x {wp} pillar grid at stride {s} does not "
+                f"give the {self.grid.shape} fusion grid"
+            )
+        self.temporal_fusion = TemporalFusion(c, cfg.temporal_heads, cfg.temporal_downsample)
+        self.compression = Compression(c, cfg.compression_ratio, cfg.share_dtype)
+        self.fusion = build_fusion(cfg.fusion, c, heads=cfg.fusion_heads)
+        self.map_encoder = (
+            MapEncoder(c, cfg.map_channels, cfg.map_heads, self.grid, self.map_grid)
+            if cfg.use_map
+            else None
+        )
+        # --- auxiliary heads (detection, prediction) ---
+        self.detection_head = DetectionHead(cfg, self.grid)
+        self.prediction_head = PredictionHead(cfg, self.grid, steps=data.future)
+        # --- risk recognition and planning ---
+        self.occupancy_head = OccupancyHead(cfg, self.grid, steps=data.future + 1)
+        self.flow_head = FlowHead(cfg, self.grid, steps=data.future)
+        self.risk_map = self.cost_map = None
+        if cfg.planner == "mpc":
+            self.risk_map = RiskMap(c, cfg.risk_heads, self.grid)
+            self.cost_map = CostMap(
+                c,
+                steps=data.future + 1,
+                hidden=cfg.cost_hidden,
+                r_floor=cfg.r_floor,
+                q_floor=cfg.q_floor,
+            )
+            self.planner: nn.Module = MPCPlanner(cfg)
+        elif cfg.planner == "cnn":
+            self.planner = CNNPlanner(cfg, self.grid)
+        else:
+            self.planner = ModularPlanner(cfg, steps=data.future + 1)
+
+    # ------------------------------------------------------------------------------------------
+    def scene_feature(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Scenario awareness up to F_p: ``{"features": F_p [B, C, H, W], "fused": F_s [B, C, H,
+        W], "bits": [B, A] float64}``."""
+        agent_mask = batch["agent_mask"].bool()
+        hist_valid = batch["agent_hist_valid"].bool()
+        time_offset = batch["agent_time_offset"]
+        b, a, t = hist_valid.shape
+        c, (h, w) = self.config.channels, self.grid.shape
+        # LiDAR feature extraction, per agent and history frame (active clouds only).
+        active = (agent_mask[..., None] & hist_valid).reshape(-1)  # [B·A·T_h]
+        canvas, clouds = self.pillars(batch["points"], batch["point_cloud"], active)
+        f = self.backbone(canvas).permute(0, 2, 3, 1)  # [n_active, H, W, C] (channels_last)
+        f_l = f.new_zeros(b * a * t, h, w, c).index_copy(0, clouds, f)
+        f_l = f_l.view(b, a, t, h, w, c).permute(0, 1, 2, 5, 3, 4)  # [B, A, T_h, C, H, W]
+        # Temporal fusion (Eq. 1), compression and sharing, warp, multi-agent fusion (Eq. 2).
+        f_t = self.temporal_fusion(f_l, hist_valid, time_offset, agent_mask)  # [B, A, C, H, W]
+        shared, bits = self.compression(f_t, agent_mask)
+        warped = warp_to_ego(shared, batch["agent_to_ego"], self.grid)
+        f_s = self.fusion(warped, agent_mask, batch["agent_is_cav"].bool(), time_offset[..., 0])
+        # Map feature extraction.
+        f_p = f_s
+        if self.map_encoder is not None:
+            f_p = self.map_encoder(
+                f_s, batch["map_polylines"], batch["map_polyline_mask"], batch["map_cell_index"]
+            )
+        return {"features": f_p, "fused": f_s, "bits": bits}
+
+    def forward(self, batch: dict, stage: int = 2) -> dict:
+        """Outputs (DESIGN §6): ``features`` F_p [B, C, H, W], ``fused`` F_s, ``bits [B, A]``,
+        ``det`` (dict of ``cls [B, n_a, H, W]``, ``box [B, n_a·7, H, W]``, ``dir [B, n_a·2, H,
+        W]``), ``pred`` (offsets ``[B, n_a·6·2, H, W]``); stage 2 adds ``occupancy [B, T, H, W]``
+        (logits), ``flow [B, T−1, H, W, 2]``, ``plan [ΣV, 6, 3]`` and, with the MPC planner,
+        ``risk_map [ΣV, H·W]``, ``cost`` (Q, R, g, h, Z) and ``plan_status [ΣV]``."""
+        if stage not in (1, 2):
+            raise ValueError(f"stage: expected 1 or 2, got {stage!r}")
+        out = self.scene_feature(batch)
+        f_p = out["features"]
+        out["det"] = self.detection_head(f_p)
+        out["pred"] = self.prediction_head(f_p)
+        if stage == 1:
+            return out
+        out["occupancy"], f_occ = self.occupancy_head(f_p)  # F_p': the risk map's feature
+        out["flow"] = self.flow_head(f_occ)
+        veh_mask = batch["veh_mask"].bool()
+        speed, size = batch["veh_speed"], batch["veh_size"]
+        if self.config.planner == "mpc":
+            f_r, w_r = self.risk_map(f_occ, self._risk_queries(out, batch), veh_mask)
+            cost = self.cost_map(f_r)
+            planned = self.planner(cost, speed[veh_mask], size[veh_mask])
+            out.update(risk_map=w_r, cost=cost, plan=planned["plan"], plan_status=planned["status"])
+        elif self.config.planner == "cnn":
+            out["plan"] = self.planner(f_p, batch["veh_pose"], veh_mask, speed)
+        else:
+            dets = self.detect(out)
+            out["plan"] = self.planner(dets, batch["veh_pose"], size, speed, veh_mask)
+        return out
+
+    def _risk_queries(self, out: dict, batch: dict) -> torch.Tensor:
+        """``[B, V, 2]`` ego-frame positions of the risk map's vehicle queries (module
+        docstring)."""
+        xy = batch["veh_pose"][..., :2]
+        if self.training or self.config.risk_queries != "detections":
+            return xy
+        xy = xy.clone()
+        for b, det in enumerate(self.detect(out)):
+            centres = det["boxes"][:, :2].to(xy.dtype)
+            if centres.shape[0] == 0:
+                continue
+            dist, near = torch.cdist(xy[b], centres).min(1)  # [V]
+            snap = (dist <= QUERY_SNAP) & ~batch["veh_is_ego"][b].bool()
+            xy[b] = torch.where(snap[:, None], centres[near], xy[b])
+        return xy
+
+    def loss(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
+        """Named loss terms for what ``outputs`` contain, and ``"total"`` (module docstring)."""
+        terms: dict[str, torch.Tensor] = {}
+        weights: dict[str, float] = {}
+
+        def add(values: dict, head_weights: dict) -> None:
+            terms.update(values)
+            weights.update({k: float(head_weights.get(k, 1.0)) for k in values})
+
+        targets = self.detection_head.targets(batch)  # shared by both auxiliary heads
+        det = self.detection_head.loss(outputs["det"], batch, targets)
+        add(det, self.detection_head.loss_weights)
+        pred = self.prediction_head.loss(outputs["pred"], outputs["det"], batch, targets)
+        add(pred, self.prediction_head.loss_weights)
+        if "occupancy" in outputs:
+            occ = self.occupancy_head.loss(outputs["occupancy"], batch)
+            add(occ, self.occupancy_head.loss_weights)
+        if "flow" in outputs:
+            add(self.flow_head.loss(outputs["flow"], batch), self.flow_head.loss_weights)
+        if "plan" in outputs:
+            add(planning_loss(outputs["plan"], batch, self.config), {})  # already weighted
+        total = outputs["features"].new_zeros(())
+        for k, v in terms.items():
+            total = total + weights[k] * v
+        terms["total"] = total
+        return terms
+
+    @torch.no_grad()
+    def detect(self, outputs: dict) -> list[dict]:
+        """Per sample: ``boxes [K, 7]``, ``scores [K]``, ``labels [K]``, ``future [K, 6, 2]``
+        (ego frame), from the detection and prediction heads (DESIGN §6)."""
+        dets = self.detection_head.decode(outputs["det"])
+        return self.prediction_head.decode(outputs["pred"], dets)
+
+    def interpret(self, batch: dict) -> list[dict]:
+        """Per sample, numpy: ``risk_map [V, H, W]``, ``Q [V, T, 4]``, ``R [V, T, 2, 2]``,
+        ``g [V, T, 4]``, ``h [V, T, 2]``, ``plan [V, 6, 3]``, ``veh_ids [V]`` (eval mode, no
+        gradients; ``riskmm.models.interpret``)."""
+        return interpret(self, batch)
