@@ -668,3 +668,12 @@ def test_stub_lists_the_geometry_functions():
         fn = getattr(_core, name)
         sig = inspect.signature(fn)
         assert stubs[name] == list(sig.parameters), name
+
+
+@pytest.mark.parametrize("op", [box_iou_bev, boxes_overlap])
+def test_pairwise_output_too_large_is_a_memory_error(op):
+    """2^20 x 2^20 pairs (8 TB of float64) must be refused before anything is allocated."""
+    a = torch.zeros((2**20, 5), dtype=torch.float64)
+    a[:, 2:4] = 1.0
+    with pytest.raises(MemoryError, match="pairwise boxes"):
+        op(a, a)

@@ -631,3 +631,68 @@ def test_voxelize_dynamic_coords_equal_spconv_on_a_lidar_sized_cloud():
     _, expect, _ = _spconv()(vs, pr, 4, 10**6, 1)(torch.from_numpy(pts))
     coords, pv = ops.voxelize_dynamic(torch.from_numpy(pts), voxel_size=vs, pc_range=pr)
     assert torch.equal(coords, expect) and int((pv >= 0).sum()) > 80_000
+
+
+# ------------------------------------------------------------------------------------------------
+# sizes that cannot exist: MemoryError / ValueError, quickly, without allocating
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("max_points", [2**62, 2**40, 2**63 - 1])
+def test_huge_max_points_is_a_memory_error(max_points):
+    kw = dict(voxel_size=VS, pc_range=PR, max_points=max_points)
+    pts = torch.rand(50, 4)
+    with pytest.raises(MemoryError, match="voxels"):
+        ops.voxelize(pts, **kw)
+    with pytest.raises(MemoryError, match="voxels"):
+        ops.voxelize_batch([pts, pts], **kw)
+    with pytest.raises(MemoryError, match="voxels"):
+        ops.voxelize_torch(pts, **kw)
+
+
+def test_sizes_past_the_index_range_are_value_errors():
+    with pytest.raises(ValueError, match="max_points"):
+        ops.voxelize(torch.rand(5, 4), voxel_size=VS, pc_range=PR, max_points=2**64)
+    with pytest.raises(ValueError, match="max_voxels"):
+        ops.voxelize(torch.rand(5, 4), voxel_size=VS, pc_range=PR, max_voxels=2**63)
+    # 1e9 cells per axis pass the per-axis limit, but 1e27 cells in all do not fit an index.
+    with pytest.raises(ValueError, match="voxel_size"):
+        ops.voxelize_dynamic(
+            torch.rand(5, 4), voxel_size=(1e-3,) * 3, pc_range=(0, 0, 0, 1e6, 1e6, 1e6)
+        )
+
+
+def _count_threads(n_workers, env, monkeypatch):
+    import torch.utils.data as tud
+
+    from riskmm import _core
+
+    class Threads(tud.Dataset):
+        def __len__(self):
+            return n_workers
+
+        def __getitem__(self, i):
+            return _core.num_threads()
+
+    for k in ("RISKMM_NUM_THREADS", "RAYON_NUM_THREADS"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    loader = tud.DataLoader(
+        Threads(), batch_size=None, num_workers=n_workers, multiprocessing_context="fork"
+    )
+    return sorted(int(x) for x in loader)
+
+
+@pytest.mark.parametrize(
+    "n_workers, env, expect",
+    [
+        (2, {"RAYON_NUM_THREADS": "4"}, 2),  # a worker gets its share: 4 cores / 2 workers
+        (3, {"RAYON_NUM_THREADS": "4"}, 1),  # never less than 1
+        (2, {"RAYON_NUM_THREADS": "4", "RISKMM_NUM_THREADS": "3"}, 3),  # explicit wins
+    ],
+)
+def test_forked_dataloader_worker_pool_is_its_share_of_the_cores(
+    n_workers, env, expect, monkeypatch
+):
+    assert _count_threads(n_workers, env, monkeypatch) == [expect] * n_workers

@@ -30,6 +30,7 @@ use parry2d_f64::shape::Cuboid;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::mem::{alloc_zeroed, shape_len, size_mul, try_filled, ZeroBits};
 
 /// Values per box row: (x, y, length, width, yaw).
 pub const BOX_DIM: usize = 5;
@@ -247,20 +248,23 @@ fn overlap(a: &OBox, b: &OBox) -> bool {
 }
 
 /// Fills an `[N, M]` row-major matrix with `f(a_i, b_j)`, rows in parallel, where `f` is
-/// `T::default()` (0 / false) whenever the bounding circles are apart.
+/// 0 / false whenever the bounding circles are apart.
 ///
 /// That lets most pairs be skipped without being visited: `b` is sorted by centre x once, and row
 /// i only visits the boxes whose x lies within `r_i + max_j r_j` of `a_i`'s (a binary search gives
 /// the window). In a driving scene that is a few percent of the row.
-fn pairwise<T: Send + Copy + Default>(
+///
+/// The output is allocated (zeroed, fallibly) before anything else: `[N, M]` too large for
+/// memory is an `OutOfMemory` error, not an abort.
+fn pairwise<T: Send + ZeroBits>(
     a: &[OBox],
     b: &[OBox],
     f: impl Fn(&OBox, &OBox) -> T + Sync,
-) -> Vec<T> {
+) -> Result<Vec<T>> {
     let m = b.len();
-    let mut out = vec![T::default(); a.len() * m];
-    if m == 0 {
-        return out;
+    let mut out: Vec<T> = alloc_zeroed(size_mul(a.len(), m, "pairwise boxes")?, "pairwise boxes")?;
+    if out.is_empty() {
+        return Ok(out);
     }
     let mut order: Vec<usize> = (0..m).collect();
     order.sort_by(|&i, &j| b[i].cx.total_cmp(&b[j].cx));
@@ -277,7 +281,7 @@ fn pairwise<T: Send + Copy + Default>(
                 row[j] = f(ai, &b[j]);
             }
         });
-    out
+    Ok(out)
 }
 
 fn aligned<T: Send>(
@@ -305,7 +309,7 @@ fn aligned<T: Send>(
 /// Pairwise rotated BEV IoU: `a` is `[N, 5]`, `b` is `[M, 5]` (flat, row-major), result `[N, M]`.
 pub fn box_iou_bev(a: &[f64], b: &[f64]) -> Result<Vec<f64>> {
     let (a, b) = (prepare("a", a)?, prepare("b", b)?);
-    Ok(pairwise(&a, &b, iou))
+    pairwise(&a, &b, iou)
 }
 
 /// IoU of aligned pairs: `a` and `b` are both `[K, 5]`, result `[K]` (IoU of `a_k` with `b_k`).
@@ -317,7 +321,7 @@ pub fn box_iou_bev_aligned(a: &[f64], b: &[f64]) -> Result<Vec<f64>> {
 /// Pairwise overlap flags of closed boxes (touching counts): result `[N, M]`.
 pub fn boxes_overlap(a: &[f64], b: &[f64]) -> Result<Vec<bool>> {
     let (a, b) = (prepare("a", a)?, prepare("b", b)?);
-    Ok(pairwise(&a, &b, overlap))
+    pairwise(&a, &b, overlap)
 }
 
 /// Overlap flags of aligned pairs: result `[K]`.
@@ -370,8 +374,11 @@ pub struct TtcDims {
     pub steps: usize,
 }
 
-fn check_len(arg: &'static str, got: usize, want: usize, shape: &str) -> Result<()> {
-    if got != want {
+/// `got` must be the element count of `dims` (a product that overflows matches nothing: no
+/// array that large exists).
+fn check_len(arg: &'static str, got: usize, dims: &[usize], shape: &str) -> Result<()> {
+    if Some(got) != shape_len(dims) {
+        let want = shape_len(dims).map_or_else(|| "more".to_string(), |n| n.to_string());
         return Err(Error::invalid(
             arg,
             format!("expected {want} values for shape {shape}, got {got}"),
@@ -487,11 +494,11 @@ pub fn time_to_collision(
         agents: n,
         steps: t,
     } = dims;
-    check_len("ego", ego.len(), b * t * 3, "[B, T, 3]")?;
-    check_len("ego_size", ego_size.len(), b * 2, "[B, 2]")?;
-    check_len("agents", agents.len(), b * n * t * 3, "[B, N, T, 3]")?;
-    check_len("agent_size", agent_size.len(), b * n * 2, "[B, N, 2]")?;
-    check_len("valid", valid.len(), b * n * t, "[B, N, T]")?;
+    check_len("ego", ego.len(), &[b, t, 3], "[B, T, 3]")?;
+    check_len("ego_size", ego_size.len(), &[b, 2], "[B, 2]")?;
+    check_len("agents", agents.len(), &[b, n, t, 3], "[B, N, T, 3]")?;
+    check_len("agent_size", agent_size.len(), &[b, n, 2], "[B, N, 2]")?;
+    check_len("valid", valid.len(), &[b, n, t], "[B, N, T]")?;
     if !(dt.is_finite() && dt > 0.0) {
         return Err(Error::invalid(
             "dt",
@@ -525,8 +532,9 @@ pub fn time_to_collision(
             ),
         ));
     }
-    let mut ttc = vec![f64::INFINITY; b * n * t];
-    let mut lateral = vec![0.0; b * n * t];
+    // b·n·t = valid.len() (checked above), so these sizes cannot overflow.
+    let mut ttc = try_filled(b * n * t, f64::INFINITY, "ttc")?;
+    let mut lateral: Vec<f64> = alloc_zeroed(b * n * t, "lateral")?;
     if b * n * t == 0 {
         return Ok((ttc, lateral));
     }
@@ -687,5 +695,23 @@ mod tests {
         let far = [[10.0, 0.0, 0.0]; 3];
         let (ttc, _) = one_agent(&ego, &far, &[true; 3]);
         assert!(ttc.iter().all(|v| v.is_infinite()));
+    }
+
+    #[test]
+    fn impossible_sizes_are_errors_not_aborts() {
+        let a: Vec<f64> = [0.0, 0.0, 1.0, 1.0, 0.0].repeat(1 << 20);
+        assert!(matches!(box_iou_bev(&a, &a), Err(Error::OutOfMemory(_))));
+        assert!(matches!(boxes_overlap(&a, &a), Err(Error::OutOfMemory(_))));
+        // An agents axis whose product with the others overflows matches no buffer.
+        let dims = TtcDims {
+            batch: 2,
+            agents: usize::MAX / 4,
+            steps: 7,
+        };
+        let r = time_to_collision(&[0.0; 42], &[1.0; 4], &[], &[], &[], dims, 0.5, 0.9);
+        assert!(matches!(
+            r,
+            Err(Error::InvalidArgument { arg: "agents", .. })
+        ));
     }
 }

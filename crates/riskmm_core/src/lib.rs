@@ -7,6 +7,7 @@
 pub mod error;
 pub mod geometry;
 pub mod lidar;
+mod mem;
 pub mod mpc;
 pub mod voxel;
 

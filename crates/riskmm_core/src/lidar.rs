@@ -28,6 +28,7 @@
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::mem::{try_filled, try_with_capacity};
 
 /// Columns of a box row: x, y, z_centre, length, width, height, yaw.
 pub const BOX_COLS: usize = 7;
@@ -408,15 +409,7 @@ const MISS: Hit = Hit {
 
 /// A vector of `n` copies of `v`, or [`Error::OutOfMemory`] (an absurd ray count must not abort).
 fn filled<T: Clone>(n: usize, v: T) -> Result<Vec<T>> {
-    let mut out = Vec::new();
-    out.try_reserve_exact(n).map_err(|_| {
-        Error::OutOfMemory(format!(
-            "raycast_lidar: cannot allocate {n} x {} bytes",
-            std::mem::size_of::<T>()
-        ))
-    })?;
-    out.resize(n, v);
-    Ok(out)
+    try_filled(n, v, "raycast_lidar rays")
 }
 
 /// Casts one scan. `sensor_to_world` is row-major 4×4; `boxes` is `[K, 7]` row-major (see the
@@ -516,8 +509,9 @@ pub fn raycast(
 
     let n_hit = hits.iter().filter(|h| h.k != NO_HIT).count();
     let mut scan = Scan {
-        points: Vec::with_capacity(n_hit * 4),
-        hit_index: Vec::with_capacity(n_hit),
+        // n_hit ≤ n_rays, whose 24-byte hits exist: 4 · n_hit cannot overflow.
+        points: try_with_capacity(n_hit * 4, "points")?,
+        hit_index: try_with_capacity(n_hit, "hit_index")?,
     };
     for h in hits.iter().filter(|h| h.k != NO_HIT) {
         scan.points.extend_from_slice(&h.p);

@@ -29,6 +29,7 @@ use std::collections::HashMap;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::mem::{alloc_zeroed, size_mul, try_with_capacity};
 
 /// Sentinel for "this point is dropped" in the per-point index buffer.
 pub(crate) const DROPPED: u64 = u64::MAX;
@@ -243,28 +244,6 @@ pub(crate) fn with_dense_table<R>(cells: usize, f: impl FnOnce(&mut [i32]) -> R)
     })
 }
 
-/// An empty `Vec` with room for `n` values, or `OutOfMemory` (capacity overflow included)
-/// instead of an abort.
-pub(crate) fn try_with_capacity<T>(n: usize, what: &str) -> Result<Vec<T>> {
-    let mut v = Vec::new();
-    v.try_reserve_exact(n).map_err(|_| {
-        Error::OutOfMemory(format!(
-            "cannot allocate {n} values of {} bytes for {what}",
-            std::mem::size_of::<T>()
-        ))
-    })?;
-    Ok(v)
-}
-
-/// `a · b` or `OutOfMemory` naming what the product sizes (an output that large cannot exist).
-pub(crate) fn size_mul(a: usize, b: usize, what: &str) -> Result<usize> {
-    a.checked_mul(b).ok_or_else(|| {
-        Error::OutOfMemory(format!(
-            "{what}: {a} × {b} elements overflow the address space"
-        ))
-    })
-}
-
 pub(crate) fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
     if num_features < 3 {
         return Err(Error::invalid(
@@ -427,67 +406,6 @@ fn scatter(points: &[f32], num_features: usize, dest: &[u64], out: &mut [f32]) {
                 std::ptr::copy_nonoverlapping(p.as_ptr(), ptr.get().add(start), num_features);
             }
         });
-}
-
-/// Asks Linux to back a large, not yet touched buffer with transparent huge pages. The outputs are
-/// tens to hundreds of MB written once; with 4 KiB pages the page faults dominate the whole op
-/// (measured: ~3/4 of a 20-cloud batch), with 2 MiB pages they are ~500× fewer. Advisory only:
-/// if THP is off or the call fails, nothing changes.
-#[cfg(target_os = "linux")]
-fn advise_huge_pages(ptr: *mut u8, len: usize) {
-    const HUGE: usize = 2 << 20;
-    if len < 2 * HUGE {
-        return;
-    }
-    let start = (ptr as usize).div_ceil(HUGE) * HUGE;
-    let end = (ptr as usize + len) / HUGE * HUGE;
-    if end > start {
-        // SAFETY: [start, end) lies inside the allocation just made; madvise(MADV_HUGEPAGE)
-        // changes no contents and no mapping, only how future faults are served.
-        unsafe {
-            libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
-        }
-    }
-}
-
-#[cfg(not(target_os = "linux"))]
-fn advise_huge_pages(_ptr: *mut u8, _len: usize) {}
-
-/// Element types whose all-zero bit pattern is the value 0 (so a zeroed allocation is a valid,
-/// zero-filled buffer of them).
-pub(crate) trait ZeroBits: Copy {}
-impl ZeroBits for f32 {}
-impl ZeroBits for i32 {}
-impl ZeroBits for i64 {}
-
-/// A zeroed `Vec<T>` of length `n`, or `OutOfMemory` instead of an abort.
-///
-/// Uses the allocator's zeroed allocation (calloc): large buffers come as lazily zeroed pages,
-/// so the zeroing happens on first touch inside the parallel pass that fills them instead of in
-/// one serial pass over the whole output.
-pub(crate) fn alloc_zeroed<T: ZeroBits>(n: usize, what: &str) -> Result<Vec<T>> {
-    if n == 0 || std::mem::size_of::<T>() == 0 {
-        return Ok(Vec::new());
-    }
-    let oom = || {
-        Error::OutOfMemory(format!(
-            "cannot allocate {n} values of {} bytes for {what}",
-            std::mem::size_of::<T>()
-        ))
-    };
-    let layout = std::alloc::Layout::array::<T>(n).map_err(|_| oom())?;
-    // SAFETY: `layout` has non-zero size. A non-null result is a zeroed allocation of exactly
-    // `n` T (all-zero bits are 0 for every `ZeroBits` type) with the global allocator's layout
-    // for `Vec<T>`, so `from_raw_parts(ptr, n, n)` is valid and the Vec frees it with the same
-    // layout.
-    unsafe {
-        let ptr = std::alloc::alloc_zeroed(layout) as *mut T;
-        if ptr.is_null() {
-            return Err(oom());
-        }
-        advise_huge_pages(ptr as *mut u8, layout.size());
-        Ok(Vec::from_raw_parts(ptr, n, n))
-    }
 }
 
 /// Voxelises one cloud of `points.len() / num_features` points, row-major `[N, F]`.
@@ -848,6 +766,30 @@ mod tests {
         assert!(fine.num_cells() > DENSE_TABLE_MAX_CELLS);
         let pts = cloud(2000, 4, 5);
         assert_eq!(voxelize(&pts, 4, &fine).unwrap(), reference(&pts, 4, &fine));
+    }
+
+    #[test]
+    fn impossible_sizes_are_errors_not_panics() {
+        let pts = cloud(100, 4, 1);
+        for mp in [usize::MAX, 1 << 62, 1 << 40] {
+            let c = cfg(mp, 10);
+            assert!(matches!(voxelize(&pts, 4, &c), Err(Error::OutOfMemory(_))));
+            assert!(matches!(
+                voxelize_batch(&[&pts, &pts], 4, &c),
+                Err(Error::OutOfMemory(_))
+            ));
+        }
+        // 1e9 cells per axis is allowed, 1e27 in all is not.
+        assert!(matches!(
+            VoxelConfig::new([1e-3; 3], [0.0, 0.0, 0.0, 1e6, 1e6, 1e6], 1, 1),
+            Err(Error::InvalidArgument {
+                arg: "voxel_size",
+                ..
+            })
+        ));
+        // voxels [1, P = 0, 4] (numpy allows it) must not reach a zero-length chunk.
+        let f = pillar_point_features(&[], &[0], &[0, 0, 0], 3, 0, 4, &cfg(1, 1)).unwrap();
+        assert!(f.is_empty());
     }
 
     #[test]

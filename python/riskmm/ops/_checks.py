@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -51,8 +52,12 @@ def float_tuple(x: object, name: str, n: int) -> tuple[float, ...]:
 
 
 def positive_int(x: object, name: str) -> int:
+    """An int in ``[1, 2**63 - 1]`` (the sizes the Rust core takes; a product of them that does
+    not fit memory is a MemoryError there)."""
     if isinstance(x, bool) or not isinstance(x, numbers.Integral):
         raise TypeError(f"{name}: expected an int, got {type(x).__name__}")
     if int(x) < 1:
         raise ValueError(f"{name}: must be at least 1, got {int(x)}")
+    if int(x) > sys.maxsize:
+        raise ValueError(f"{name}: must be at most {sys.maxsize}, got {int(x)}")
     return int(x)

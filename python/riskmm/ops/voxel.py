@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -192,7 +193,13 @@ def voxelize_torch(
 
     m = min(u, mv)
     keep = (vid < m) & (slot < mp)
-    voxels = torch.zeros((m, mp, n_feat), dtype=torch.float32, device=dev)
+    # The Rust path's rule: an output that cannot exist is a MemoryError.
+    if m * mp * n_feat * 4 > sys.maxsize:
+        raise MemoryError(f"voxels: [{m}, {mp}, {n_feat}] float32 does not fit in memory")
+    try:
+        voxels = torch.zeros((m, mp, n_feat), dtype=torch.float32, device=dev)
+    except RuntimeError as e:  # torch's allocation failure (torch.OutOfMemoryError on GPUs)
+        raise MemoryError(f"voxels: cannot allocate [{m}, {mp}, {n_feat}] float32: {e}") from e
     voxels[vid[keep], slot[keep]] = pts[idx[keep]]
     cells = uniq[order[:m]]
     coords = torch.stack([cells // (gx * gy), (cells // gx) % gy, cells % gx], dim=1)

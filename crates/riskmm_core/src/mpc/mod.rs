@@ -48,6 +48,7 @@ use nalgebra::{Matrix2, Matrix2x4, Vector4};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::mem::{shape_len, size_mul, try_filled};
 use qp::{kind, num_constraints, Condensed, Cons, Kind};
 use stage::{inv_pd2, load_factor, riccati_step, store_factor, sym2, sym4, vec2, vec4, Dyn};
 
@@ -55,6 +56,11 @@ pub use stage::FACTOR_LEN;
 
 /// The ridge `ε` added to every stage control Hessian (see the module docs).
 pub const RIDGE: f64 = 1e-12;
+/// Longest horizon accepted. Far beyond any planner (the bounded solve is O(T²) memory and
+/// O(T³) time per problem); it keeps every per-problem size product (6T − 2 bound slots, the
+/// (2T)² condensed factor) far from overflow, also for an empty batch whose T is unconstrained
+/// by any data.
+pub const MAX_HORIZON: usize = 1 << 20;
 /// Default cap on the active-set steps per problem.
 pub const DEFAULT_MAX_ITER: usize = 100;
 
@@ -265,8 +271,11 @@ pub fn num_bound_slots(t: usize) -> usize {
     num_constraints(t)
 }
 
-fn check_len<T>(arg: &'static str, s: &[T], want: usize, shape: &str) -> Result<()> {
-    if s.len() != want {
+/// `s` must hold the element count of `dims` (a product that overflows matches nothing: no
+/// array that large exists).
+fn check_len<T>(arg: &'static str, s: &[T], dims: &[usize], shape: &str) -> Result<()> {
+    if Some(s.len()) != shape_len(dims) {
+        let want = shape_len(dims).map_or_else(|| "more".to_string(), |n| n.to_string());
         return Err(Error::invalid(
             arg,
             format!("expected {want} values ({shape}), got {}", s.len()),
@@ -298,22 +307,22 @@ impl<T: Real> Problem<'_, T> {
     /// Validates lengths, finiteness and ranges (argument names as in the Python API).
     pub fn validate(&self) -> Result<()> {
         let (b, t) = (self.batch, self.horizon);
-        if t < 2 {
+        if !(2..=MAX_HORIZON).contains(&t) {
             return Err(Error::invalid(
                 "Q",
-                format!("horizon T must be >= 2, got {t}"),
+                format!("horizon T must be in [2, {MAX_HORIZON}], got {t}"),
             ));
         }
         if !positive(self.dt) {
             return Err(Error::invalid("dt", "must be finite and > 0"));
         }
-        check_len("x0", self.x0, b * 4, "[B, 4]")?;
-        check_len("Q", self.q, b * t * 16, "[B, T, 4, 4]")?;
-        check_len("R", self.r, b * t * 4, "[B, T, 2, 2]")?;
-        check_len("g", self.g, b * t * 4, "[B, T, 4]")?;
-        check_len("h", self.h, b * t * 2, "[B, T, 2]")?;
-        check_len("v_ref", self.v_ref, b * t, "[B, T]")?;
-        check_len("wheelbase", self.wheelbase, b, "[B]")?;
+        check_len("x0", self.x0, &[b, 4], "[B, 4]")?;
+        check_len("Q", self.q, &[b, t, 16], "[B, T, 4, 4]")?;
+        check_len("R", self.r, &[b, t, 4], "[B, T, 2, 2]")?;
+        check_len("g", self.g, &[b, t, 4], "[B, T, 4]")?;
+        check_len("h", self.h, &[b, t, 2], "[B, T, 2]")?;
+        check_len("v_ref", self.v_ref, &[b, t], "[B, T]")?;
+        check_len("wheelbase", self.wheelbase, &[b], "[B]")?;
         for (arg, s) in [
             ("x0", self.x0),
             ("Q", self.q),
@@ -335,18 +344,18 @@ impl<T: Real> Problem<'_, T> {
 impl<T: Real> Bounds<'_, T> {
     fn validate(&self, b: usize, t: usize) -> Result<()> {
         if let Some(v) = self.v_max {
-            check_len("v_max", v, b, "[B]")?;
+            check_len("v_max", v, &[b], "[B]")?;
             check_finite("v_max", v)?;
             if v.iter().any(|&x| !positive(x)) {
                 return Err(Error::invalid("v_max", "must be > 0"));
             }
         }
         if let Some(u) = self.u_min {
-            check_len("u_min", u, b * t * 2, "[B, T, 2]")?;
+            check_len("u_min", u, &[b, t, 2], "[B, T, 2]")?;
             check_finite("u_min", u)?;
         }
         if let Some(u) = self.u_max {
-            check_len("u_max", u, b * t * 2, "[B, T, 2]")?;
+            check_len("u_max", u, &[b, t, 2], "[B, T, 2]")?;
             check_finite("u_max", u)?;
         }
         if let (Some(lo), Some(hi)) = (self.u_min, self.u_max) {
@@ -513,23 +522,31 @@ pub fn solve<T: Real>(p: &Problem<'_, T>, bounds: Option<&Bounds<'_, T>>) -> Res
         bd.validate(b, t)?;
     }
     let out_tol = T::FEAS_TOL.max(f64::FEAS_TOL);
+    // b·t·16 = Q's length (validated), so the per-input sizes below cannot overflow; the
+    // condensed factor [B, 2T, 2T] can, and is checked. Every buffer is allocated fallibly.
     let m = num_constraints(t);
     let mut sol = Solution {
-        x: vec![T::zero(); b * t * 4],
-        u: vec![T::zero(); b * t * 2],
-        lam: vec![0.0; b * t * 4],
-        factor: vec![0.0; b * t * FACTOR_LEN],
+        x: try_filled(b * t * 4, T::zero(), "X")?,
+        u: try_filled(b * t * 2, T::zero(), "U")?,
+        lam: try_filled(b * t * 4, 0.0, "lam")?,
+        factor: try_filled(b * t * FACTOR_LEN, 0.0, "factor")?,
         mu: Vec::new(),
         active: Vec::new(),
-        status: vec![STATUS_OK; b],
+        status: try_filled(b, STATUS_OK, "status")?,
         cond: Vec::new(),
     };
-    let n2 = 4 * t * t;
+    if b == 0 {
+        return Ok(sol);
+    }
     // Without bounds, one dummy slot per problem keeps the parallel zip below aligned.
-    let (cond_len, m_len) = if bounds.is_some() { (n2, m) } else { (1, 1) };
-    let mut cond = vec![0.0; b * cond_len];
-    let mut mu = vec![0.0; b * m_len];
-    let mut active = vec![0u8; b * m_len];
+    let (cond_len, m_len) = if bounds.is_some() {
+        (size_mul(4 * t, t, "cond")?, m)
+    } else {
+        (1, 1)
+    };
+    let mut cond = try_filled(size_mul(b, cond_len, "cond")?, 0.0, "cond")?;
+    let mut mu = try_filled(b * m_len, 0.0, "mu")?;
+    let mut active = try_filled(b * m_len, 0u8, "active")?;
     /// Per-task scratch: the widened inputs and bounds, and X, U in f64 before rounding.
     #[derive(Default)]
     struct Scratch {
@@ -676,28 +693,32 @@ pub fn backward<T: Real>(
     p.validate()?;
     let (b, t) = (p.batch, p.horizon);
     let m = num_constraints(t);
-    check_len("grad_x", grad_x, b * t * 4, "[B, T, 4]")?;
-    check_len("grad_u", grad_u, b * t * 2, "[B, T, 2]")?;
-    check_len("x", sol.x, b * t * 4, "[B, T, 4]")?;
-    check_len("u", sol.u, b * t * 2, "[B, T, 2]")?;
-    check_len("lam", sol.lam, b * t * 4, "[B, T, 4]")?;
-    check_len("factor", sol.factor, b * t * FACTOR_LEN, "[B, T, 11]")?;
+    check_len("grad_x", grad_x, &[b, t, 4], "[B, T, 4]")?;
+    check_len("grad_u", grad_u, &[b, t, 2], "[B, T, 2]")?;
+    check_len("x", sol.x, &[b, t, 4], "[B, T, 4]")?;
+    check_len("u", sol.u, &[b, t, 2], "[B, T, 2]")?;
+    check_len("lam", sol.lam, &[b, t, 4], "[B, T, 4]")?;
+    check_len("factor", sol.factor, &[b, t, FACTOR_LEN], "[B, T, 11]")?;
     if !sol.active.is_empty() {
-        check_len("active", sol.active, b * m, "[B, 6T - 2]")?;
+        check_len("active", sol.active, &[b, m], "[B, 6T - 2]")?;
     }
     if !sol.cond.is_empty() {
-        check_len("cond", sol.cond, b * 4 * t * t, "[B, 2T, 2T]")?;
+        check_len("cond", sol.cond, &[b, 4, t, t], "[B, 2T, 2T]")?;
     }
-    let z = |n: usize| vec![T::zero(); n];
+    // Sizes of validated inputs: no overflow; allocated fallibly all the same.
+    let z = |n: usize| try_filled(n, T::zero(), "gradients");
     let mut gr = Grads {
-        x0: z(b * 4),
-        q: z(b * t * 16),
-        r: z(b * t * 4),
-        g: z(b * t * 4),
-        h: z(b * t * 2),
-        v_ref: z(b * t),
-        wheelbase: z(b),
+        x0: z(b * 4)?,
+        q: z(b * t * 16)?,
+        r: z(b * t * 4)?,
+        g: z(b * t * 4)?,
+        h: z(b * t * 2)?,
+        v_ref: z(b * t)?,
+        wheelbase: z(b)?,
     };
+    if b == 0 {
+        return Ok(gr);
+    }
     /// Per-task scratch (f64): the widened inputs, incoming gradients and solution of one
     /// problem, and the adjoint's work arrays.
     struct Scratch {

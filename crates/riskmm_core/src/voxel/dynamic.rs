@@ -20,11 +20,9 @@ use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-use super::{
-    alloc_zeroed, check_points, size_mul, try_with_capacity, with_dense_table, RowPtr, VoxelConfig,
-    MIN_POINTS_PER_TASK,
-};
+use super::{check_points, with_dense_table, RowPtr, VoxelConfig, MIN_POINTS_PER_TASK};
 use crate::error::{Error, Result};
+use crate::mem::{alloc_zeroed, size_mul, try_with_capacity};
 
 /// `point_voxel` of a point that is in no voxel (outside the grid or non-finite).
 pub const NO_VOXEL: i64 = -1;
