@@ -15,7 +15,13 @@ from hypothesis import strategies as st
 
 from riskmm import _core
 from riskmm.ops import mpc_solve, mpc_solve_torch
-from riskmm.ops.mpc import RIDGE, STATUS_INFEASIBLE, STATUS_MAX_ITER, STATUS_OK
+from riskmm.ops.mpc import (
+    RIDGE,
+    STATUS_INFEASIBLE,
+    STATUS_MAX_ITER,
+    STATUS_NOT_PD,
+    STATUS_OK,
+)
 
 DT = 0.5
 
@@ -578,7 +584,7 @@ def test_core_exports_match_stub():
 
 
 # ------------------------------------------------------------------------------------------------
-# review follow-ups: NaN gradients, unsolved problems, messages, validation quirks
+# review follow-ups: NaN gradients, unsolved problems (zero gradients), messages, validation
 # ------------------------------------------------------------------------------------------------
 
 
@@ -600,37 +606,107 @@ def test_nan_incoming_gradient_propagates_on_both_backends():
         assert rel_err(a[[0, 2]], b[[0, 2]]) < 1e-8
 
 
+def _grads(ins, x, u, wx, wu):
+    ((x * wx).sum() + (u * wu).sum()).backward()
+    return [a.grad for a in ins]
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_unsolved_problems_get_nan_gradients(backend):
-    prob = make_problem(3, 7, seed=14)
-    prob = [a.clone() for a in prob]
-    prob[0][0, 1] = 20.0  # problem 0 cannot slow to v_max = 12 with |a| ≤ 0.1: infeasible
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_infeasible_problem_gets_zero_gradient_and_leaves_the_others_alone(backend, dtype):
+    """The issue's case: v0 = 40 m/s, v_max = 10, braking bounded at -1 m/s² cannot hold. That
+    problem's gradients are exactly zero (even with NaN incoming), its outputs finite; every other
+    problem's gradients equal those of solving it alone."""
+    b, t = 4, 7
+    prob = [a.clone() for a in make_problem(b, t, seed=31, dtype=dtype)]
+    bad = 2
+    prob[0][bad, 1] = 40.0
+    kw = dict(v_max=10.0, u_min=[-1.0, -0.3], u_max=[1.0, 0.3], backend=backend)
+    gen = torch.Generator().manual_seed(3)
+    wx = torch.randn(b, t, 4, generator=gen, dtype=torch.float64).to(dtype)
+    wu = torch.randn(b, t, 2, generator=gen, dtype=torch.float64).to(dtype)
+    wx[bad, 3, 1] = float("nan")  # an unsolved problem's gradient is zero even so
     ins = [a.clone().requires_grad_() for a in prob]
-    with pytest.warns(RuntimeWarning, match="infeasible"):
+    with pytest.warns(RuntimeWarning, match="1 of 4 problems are infeasible"):
+        x, u, status = mpc_solve(*ins, **kw, return_status=True)
+    assert status.tolist() == [STATUS_OK] * bad + [STATUS_INFEASIBLE] + [STATUS_OK] * (b - bad - 1)
+    assert bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
+    assert torch.equal(x[bad, 0], prob[0][bad])  # the best iterate starts at x0
+    grads = _grads(ins, x, u, wx, wu)
+    for gr in grads:
+        assert bool((gr[bad] == 0).all())
+    for i in [k for k in range(b) if k != bad]:
+        one = [a[i : i + 1].clone().requires_grad_() for a in prob]
+        xi, ui, st = mpc_solve(*one, **kw, return_status=True)
+        assert st.tolist() == [STATUS_OK]
+        assert torch.equal(xi[0], x[i].detach()) and torch.equal(ui[0], u[i].detach())
+        alone = _grads(one, xi, ui, wx[i : i + 1], wu[i : i + 1])
+        for g_batch, g_alone in zip(grads, alone, strict=True):
+            tol = 0 if backend == "rust" else (1e-12 if dtype == torch.float64 else 1e-5)
+            assert rel_err(g_batch[i : i + 1].double(), g_alone.double()) <= tol
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_iteration_cap_gives_zero_gradients(backend):
+    prob = make_problem(3, 7, seed=14)
+    ins = [a.clone().requires_grad_() for a in prob]
+    bound = torch.tensor([0.01, 100.0, 100.0], dtype=torch.float64).view(3, 1, 1)  # tight on 0
+    with pytest.warns(RuntimeWarning, match="iteration cap"):
         x, u, status = mpc_solve(
-            *ins, v_max=12.0, u_min=-0.1, u_max=0.1, backend=backend, return_status=True
+            *ins, u_min=-bound, u_max=bound, max_iter=1, return_status=True, backend=backend
         )
-    assert status.tolist()[0] == STATUS_INFEASIBLE and bool((status[1:] == STATUS_OK).all())
-    with pytest.warns(RuntimeWarning, match="1 of 3 problems ended infeasible"):
+    capped = status == STATUS_MAX_ITER
+    assert capped.tolist() == [True, False, False] and bool(torch.isfinite(x).all())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the forward warned; the backward has nothing to add
         (x.sum() + u.sum()).backward()
     for a in ins:
-        # (the twin's autograd leaves v_ref[:, T-1], which nothing uses, at 0)
-        assert bool(torch.isnan(a.grad[0]).any())
-        assert bool(torch.isfinite(a.grad[1:]).all())
-    assert bool(torch.isnan(ins[0].grad[0]).all()) and bool(torch.isnan(ins[1].grad[0]).all())
+        assert bool((a.grad[capped] == 0).all())
+        assert bool(torch.isfinite(a.grad).all())
+    assert bool((ins[1].grad[~capped] != 0).any())
 
 
-def test_iteration_cap_gives_nan_gradients():
-    prob = make_problem(3, 7, seed=14)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_hessian_not_pd_gives_finite_outputs_and_zero_gradients(backend):
+    prob = [a.clone() for a in make_problem(3, 5, seed=8)]
+    prob[2][1] = -torch.eye(2, dtype=torch.float64)  # R ≺ 0 for problem 1
     ins = [a.clone().requires_grad_() for a in prob]
-    with pytest.warns(RuntimeWarning, match="iteration cap"):
-        x, u, status = mpc_solve(*ins, u_min=-0.01, u_max=0.01, max_iter=1, return_status=True)
-    capped = status == STATUS_MAX_ITER
-    assert bool(capped.any())
-    with pytest.warns(RuntimeWarning, match="their gradients are NaN"):
-        (x.sum() + u.sum()).backward()
-    assert bool(torch.isnan(ins[1].grad[capped]).all())
-    assert bool(torch.isfinite(ins[1].grad[~capped]).all())
+    with pytest.warns(RuntimeWarning, match="not positive definite"):
+        x, u, status = mpc_solve(*ins, return_status=True, backend=backend)
+    assert status.tolist() == [STATUS_OK, STATUS_NOT_PD, STATUS_OK]
+    assert bool((u[1] == 0).all()) and bool(torch.isfinite(x).all())  # coasting from x0
+    assert float(x[1, -1, 0].detach()) == pytest.approx(
+        float(prob[0][1, 0] + 4 * DT * prob[0][1, 1])
+    )
+    for gr in _grads(ins, x, u, torch.ones_like(x), torch.ones_like(u)):
+        assert bool((gr[1] == 0).all()) and bool(torch.isfinite(gr).all())
+
+
+def test_mpc_failures_counts_outcomes_and_resets():
+    from riskmm.ops import mpc_failures
+
+    mpc_failures(reset=True)
+    prob = [a.clone() for a in make_problem(3, 7, seed=14)]
+    prob[0][0, 1] = 20.0
+    with pytest.warns(RuntimeWarning):
+        mpc_solve(*prob, v_max=12.0, u_min=-0.1, u_max=0.1)
+    with pytest.warns(RuntimeWarning):
+        mpc_solve(*prob, v_max=12.0, u_min=-0.1, u_max=0.1, backend="torch")
+    mpc_solve(*make_problem(2, 7, seed=1))
+    got = mpc_failures(reset=True)
+    assert got == {"problems": 8, "max_iter": 0, "infeasible": 2, "not_pd": 0, "adjoint_failed": 0}
+    assert mpc_failures() == dict.fromkeys(got, 0)
+
+
+def test_empty_batch_and_impossible_horizon():
+    z = lambda *s: torch.zeros(s, dtype=torch.float64)  # noqa: E731
+    x, u = mpc_solve(z(0, 4), z(0, 7, 4, 4), z(0, 7, 2, 2), z(0, 7, 4), z(0, 7, 2), z(0, 7), z(0))
+    assert x.shape == (0, 7, 4) and u.shape == (0, 7, 2)
+    t = 2**40  # zero-size tensors can claim any horizon; the size products must not overflow
+    with pytest.raises(ValueError, match="horizon"):
+        mpc_solve(
+            z(0, 4), z(0, t, 4, 4), z(0, t, 2, 2), z(0, t, 4), z(0, t, 2), z(0, t), z(0), v_max=1.0
+        )
 
 
 def test_batch_mismatch_names_both_sides():

@@ -86,7 +86,9 @@ def raycast_lidar(
 
 # ---- mpc ---- (crates/riskmm_core/src/mpc; validated and wrapped by riskmm.ops.mpc)
 # Inputs, X, U and gradients are float32 (the *_f32 functions) or float64 (*_f64); the solver
-# state lam, factor, mu, cond is float64 in both (computed in f64); `active` is uint8.
+# state lam, factor, mu, cond is float64 in both (computed in f64); `active` and `status` are uint8.
+# The backward returns the seven input gradients, then `adjoint_failed` [B] uint8; problems whose
+# status is not OK (or whose adjoint fails) get exactly zero gradients.
 def mpc_solve_f32(
     x0: npt.NDArray[np.float32],
     q: npt.NDArray[np.float32],
@@ -148,9 +150,10 @@ def mpc_backward_f32(
     factor: npt.NDArray[np.float64],
     active: npt.NDArray[np.uint8],
     cond: npt.NDArray[np.float64],
+    status: npt.NDArray[np.uint8],
     grad_x: npt.NDArray[np.float32],
     grad_u: npt.NDArray[np.float32],
-) -> tuple[npt.NDArray[np.float32], ...]: ...
+) -> tuple[npt.NDArray[np.float32] | npt.NDArray[np.uint8], ...]: ...
 def mpc_backward_f64(
     x0: npt.NDArray[np.float64],
     q: npt.NDArray[np.float64],
@@ -166,6 +169,7 @@ def mpc_backward_f64(
     factor: npt.NDArray[np.float64],
     active: npt.NDArray[np.uint8],
     cond: npt.NDArray[np.float64],
+    status: npt.NDArray[np.uint8],
     grad_x: npt.NDArray[np.float64],
     grad_u: npt.NDArray[np.float64],
-) -> tuple[npt.NDArray[np.float64], ...]: ...
+) -> tuple[npt.NDArray[np.float64] | npt.NDArray[np.uint8], ...]: ...

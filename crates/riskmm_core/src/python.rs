@@ -538,6 +538,7 @@ type MpcGrads<'py, T> = (
     Bound<'py, PyArray3<T>>,
     Bound<'py, PyArray2<T>>,
     Bound<'py, PyArray1<T>>,
+    Bound<'py, PyArray1<u8>>,
 );
 
 fn mpc_dims<T: numpy::Element>(
@@ -681,17 +682,19 @@ fn mpc_backward_impl<'py, T: crate::mpc::Real + numpy::Element>(
     factor: PyReadonlyArrayDyn<'py, f64>,
     active: PyReadonlyArrayDyn<'py, u8>,
     cond: PyReadonlyArrayDyn<'py, f64>,
+    status: PyReadonlyArrayDyn<'py, u8>,
     grad_x: PyReadonlyArrayDyn<'py, T>,
     grad_u: PyReadonlyArrayDyn<'py, T>,
 ) -> PyResult<MpcGrads<'py, T>> {
     let inp = mpc_inputs(&x0, &q, &r, &g, &h, &v_ref, &wheelbase)?;
-    let (xs, us, ls, fs, acts, cs) = (
+    let (xs, us, ls, fs, acts, cs, sts) = (
         owned(&x),
         owned(&u),
         owned(&lam),
         owned(&factor),
         owned(&active),
         owned(&cond),
+        owned(&status),
     );
     let (gx, gu) = (owned(&grad_x), owned(&grad_u));
     let gr = detached(py, || {
@@ -702,6 +705,7 @@ fn mpc_backward_impl<'py, T: crate::mpc::Real + numpy::Element>(
             factor: &fs,
             active: &acts,
             cond: &cs,
+            status: &sts,
         };
         crate::mpc::backward(&inp.problem(dt), &view, &gx, &gu)
     })?;
@@ -726,6 +730,7 @@ fn mpc_backward_impl<'py, T: crate::mpc::Real + numpy::Element>(
             .map_err(|e| shape_err("v_ref", e))?
             .into_pyarray(py),
         Array1::from_vec(gr.wheelbase).into_pyarray(py),
+        Array1::from_vec(gr.adjoint_failed).into_pyarray(py),
     ))
 }
 
@@ -758,7 +763,8 @@ macro_rules! mpc_bindings {
         }
 
         /// mpc_backward_*(x0, Q, R, g, h, v_ref, wheelbase, dt, X, U, lam, factor, active, cond,
-        /// grad_X, grad_U) -> (dx0, dQ, dR, dg, dh, dv_ref, dwheelbase)
+        /// status, grad_X, grad_U) -> (dx0, dQ, dR, dg, dh, dv_ref, dwheelbase, adjoint_failed);
+        /// problems whose status is not OK, or whose adjoint fails, get zero gradients
         #[pyfunction]
         #[allow(clippy::too_many_arguments)]
         fn $backward<'py>(
@@ -777,12 +783,13 @@ macro_rules! mpc_bindings {
             factor: PyReadonlyArrayDyn<'py, f64>,
             active: PyReadonlyArrayDyn<'py, u8>,
             cond: PyReadonlyArrayDyn<'py, f64>,
+            status: PyReadonlyArrayDyn<'py, u8>,
             grad_x: PyReadonlyArrayDyn<'py, $t>,
             grad_u: PyReadonlyArrayDyn<'py, $t>,
         ) -> PyResult<MpcGrads<'py, $t>> {
             mpc_backward_impl(
-                py, x0, q, r, g, h, v_ref, wheelbase, dt, x, u, lam, factor, active, cond, grad_x,
-                grad_u,
+                py, x0, q, r, g, h, v_ref, wheelbase, dt, x, u, lam, factor, active, cond, status,
+                grad_x, grad_u,
             )
         }
     };

@@ -10,7 +10,7 @@ from riskmm.ops.geometry import (
     time_to_collision,
 )
 from riskmm.ops.lidar import raycast_lidar, uniform_beams
-from riskmm.ops.mpc import mpc_solve, mpc_solve_torch
+from riskmm.ops.mpc import mpc_failures, mpc_solve, mpc_solve_torch
 from riskmm.ops.voxel import (
     grid_size,
     pillar_point_features,
@@ -35,6 +35,7 @@ __all__ = [
     "nms_bev",
     "time_to_collision",
     "grid_size",
+    "mpc_failures",
     "mpc_solve",
     "mpc_solve_torch",
     "pillar_point_features",

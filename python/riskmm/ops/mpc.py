@@ -33,14 +33,20 @@ Decisions this module documents (DESIGN leaves them open):
   is checked again at the output dtype's tolerance (``1e-10·(1 + |bound|)`` in float64,
   ``1e-6·(1 + |bound|)`` in float32; the active set itself works at the float64 one); a violation
   resumes the iteration (Rust) or is flagged ``STATUS_MAX_ITER`` (twin), never returned as OK.
-* A problem that hits ``max_iter`` active-set steps, is infeasible, or whose Hessian is not
-  positive definite (Q not PSD / R not PD) is never returned silently: a ``RuntimeWarning`` gives
-  the counts, and ``return_status=True`` returns the per-problem code (``STATUS_*`` below; NaN
-  outputs for ``STATUS_NOT_PD``). The backward pass returns NaN gradients for exactly the problems
-  that ended infeasible or at the iteration cap (their point is not an optimum, so it has no
-  implicit gradient) and warns with their count.
+* Training safety. A problem that hits ``max_iter`` active-set steps, is infeasible, or whose
+  Hessian is not positive definite (Q not PSD / R not PD) was not solved. Its outputs are still
+  finite: the best iterate (the last active-set iterate; for ``STATUS_NOT_PD`` the last finite
+  control iterate, else U = 0, and its rollout), marked by its status. Its gradient is exactly
+  zero (whatever its incoming gradient): its point is not an optimum, so it has no implicit
+  gradient, and a NaN one would reach every shared weight through the optimiser step. The same
+  holds for a solved problem whose adjoint system turns out singular (a degenerate active set).
+  Every other problem's gradient is unchanged (the problems are independent). The signals:
+  ``return_status=True`` returns the per-problem code (``STATUS_*`` below); :func:`mpc_failures`
+  counts the outcomes of every call in the process (for the training log); and a
+  ``RuntimeWarning`` gives the counts of a call with failures.
 * NaN / inf in the incoming gradients propagate to the gradients of their problem (as in any torch
-  op), on both backends; they are not an error.
+  op), on both backends; they are not an error. (An unsolved problem's gradient is zero even
+  then.)
 * Backends: CPU tensors run in Rust (Riccati recursion + analytic adjoint, GIL released, rayon);
   other devices, or ``backend="torch"``, run :func:`mpc_solve_torch`, the pure-torch twin (batched
   Riccati over T differentiated by autograd; the bounded problems by the same dual active set,
@@ -58,6 +64,7 @@ Decisions this module documents (DESIGN leaves them open):
 from __future__ import annotations
 
 import numbers
+import threading
 import warnings
 
 import torch
@@ -70,6 +77,50 @@ MAX_DT = 1e4
 MAX_MAX_ITER = 1_000_000
 DEFAULT_MAX_ITER = 100
 STATUS_OK, STATUS_MAX_ITER, STATUS_INFEASIBLE, STATUS_NOT_PD = 0, 1, 2, 3
+
+# Cumulative outcomes of every mpc_solve in this process (mpc_failures).
+_STATS_LOCK = threading.Lock()
+_STATS_KEYS = ("problems", "max_iter", "infeasible", "not_pd", "adjoint_failed")
+_STATS = dict.fromkeys(_STATS_KEYS, 0)
+
+
+def mpc_failures(*, reset: bool = False) -> dict[str, int]:
+    """Counts of planner outcomes since the process started (or the last reset), for logging.
+
+    Returns:
+        ``{"problems": solved + unsolved problems seen by ``mpc_solve``, "max_iter": problems
+        that hit the active-set iteration cap, "infeasible": problems whose bounds cannot all hold,
+        "not_pd": problems with a Hessian that is not positive definite, "adjoint_failed": solved
+        problems whose backward adjoint was singular}``. Every problem counted in the last four got
+        a zero gradient (module docstring). With ``reset=True`` the counters restart at zero after
+        this read, so ``mpc_failures(reset=True)`` once per optimiser step gives per-step counts.
+
+    Counts are per process (each DataLoader / DDP process has its own) and cover every call,
+    with or without autograd, on both backends.
+    """
+    with _STATS_LOCK:
+        out = dict(_STATS)
+        if reset:
+            for k in _STATS_KEYS:
+                _STATS[k] = 0
+    return out
+
+
+def _record(**counts: int) -> None:
+    with _STATS_LOCK:
+        for k, n in counts.items():
+            _STATS[k] += int(n)
+
+
+def _record_status(status: torch.Tensor) -> None:
+    _record(
+        problems=status.numel(),
+        max_iter=int((status == STATUS_MAX_ITER).sum()),
+        infeasible=int((status == STATUS_INFEASIBLE).sum()),
+        not_pd=int((status == STATUS_NOT_PD).sum()),
+    )
+
+
 _FEAS_TOL = {torch.float64: 1e-10, torch.float32: 1e-6}
 
 _SHAPES = {
@@ -218,12 +269,15 @@ def _warn_status(status: torch.Tensor) -> None:
         counts = {
             "hit the active-set iteration cap": int((status == STATUS_MAX_ITER).sum()),
             "are infeasible": int((status == STATUS_INFEASIBLE).sum()),
-            "have a Hessian that is not positive definite (NaN output)": int(
-                (status == STATUS_NOT_PD).sum()
-            ),
+            "have a Hessian that is not positive definite": int((status == STATUS_NOT_PD).sum()),
         }
         msg = "; ".join(f"{n} of {status.numel()} problems {k}" for k, n in counts.items() if n)
-        warnings.warn(f"mpc_solve: {msg}", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"mpc_solve: {msg} (their outputs are the last iterate and their gradients are zero; "
+            "see return_status=True and riskmm.ops.mpc_failures())",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 class _MpcRust(torch.autograd.Function):
@@ -262,51 +316,51 @@ class _MpcRust(torch.autograd.Function):
         gx = torch.zeros((b, t, 4), dtype=dtype) if grad_x is None else grad_x
         gu = torch.zeros((b, t, 2), dtype=dtype) if grad_u is None else grad_u
         bw = _core.mpc_backward_f64 if f64 else _core.mpc_backward_f32
-        grads = bw(*ins, ctx.dt, xs, us, *ctx.sol, _np(gx), _np(gu))
-        grads = _nan_unsolved([torch.from_numpy(a) for a in grads], ctx.status)
+        # Problems whose status is not OK get exactly zero gradients in the Rust adjoint itself.
+        *grads, adjoint_failed = bw(
+            *ins, ctx.dt, xs, us, *ctx.sol, _np(ctx.status), _np(gx), _np(gu)
+        )
+        n_failed = int(adjoint_failed.sum())
+        if n_failed:
+            _record(adjoint_failed=n_failed)
+            warnings.warn(
+                f"mpc_solve backward: the adjoint of {n_failed} of {len(adjoint_failed)} solved "
+                "problems is singular (degenerate active set); their gradients are zero",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        grads = [torch.from_numpy(a) for a in grads]
         return (*grads, None, None, None, None, None)
 
 
-def _unsolved(status: torch.Tensor) -> torch.Tensor:
-    return (status == STATUS_MAX_ITER) | (status == STATUS_INFEASIBLE)
+class _Gate:
+    """Which problems the twin's backward pass must cut out (``bad [B]`` bool), known only after
+    the forward solve."""
+
+    bad: torch.Tensor | None = None
 
 
-def _nan_unsolved(grads, status):
-    """NaN gradients for the problems that ended infeasible or at the iteration cap (their point
-    is not an optimum, so the implicit gradient does not exist), with a RuntimeWarning."""
-    bad = _unsolved(status)
-    n = int(bad.sum())
-    if not n:
-        return grads
-    warnings.warn(
-        f"mpc_solve backward: {n} of {status.numel()} problems ended infeasible or at the "
-        "active-set iteration cap; their gradients are NaN",
-        RuntimeWarning,
-        stacklevel=3,
-    )
-    out = []
-    for gr in grads:
-        if gr is None:
-            out.append(None)
-            continue
-        m = bad.to(gr.device).reshape((-1,) + (1,) * (gr.dim() - 1))
-        out.append(torch.where(m, torch.full_like(gr, float("nan")), gr))
-    return out
-
-
-class _NanUnsolved(torch.autograd.Function):
-    """Identity on (X, U) whose backward makes the gradients of the unsolved problems NaN (the
-    twin's counterpart of the Rust backward's rule; rows are independent in the twin)."""
+class _ZeroRows(torch.autograd.Function):
+    """Identity on the twin's inputs whose backward sets the gradient rows of the problems that
+    ``gate.bad`` marks to exactly zero. Zeroing the incoming gradients instead would not do: the
+    backward pass of a failed problem's graph can turn 0 into NaN (0 · inf, 0 / 0)."""
 
     @staticmethod
-    def forward(ctx, x, u, status):
-        ctx.status = status
-        return x.view_as(x), u.view_as(u)
+    def forward(ctx, gate, *ts):
+        ctx.gate = gate
+        return tuple(t.view_as(t) for t in ts)
 
     @staticmethod
-    def backward(ctx, gx, gu):
-        gx, gu = _nan_unsolved([gx, gu], ctx.status)
-        return gx, gu, None
+    def backward(ctx, *grads):
+        bad = ctx.gate.bad
+        out = []
+        for gr in grads:
+            if gr is None or bad is None or not bool(bad.any()):
+                out.append(gr)
+                continue
+            m = bad.to(gr.device).reshape((-1,) + (1,) * (gr.dim() - 1))
+            out.append(torch.where(m, torch.zeros_like(gr), gr))
+        return (None, *out)
 
 
 def mpc_solve(
@@ -339,11 +393,13 @@ def mpc_solve(
         v_max, u_min, u_max: optional bounds (module docstring for accepted shapes).
         backend: ``"auto"`` (Rust on CPU, torch twin elsewhere), ``"rust"`` or ``"torch"``.
         max_iter: cap on active-set steps per problem.
-        return_status: also return ``status [B]`` uint8 (``STATUS_*``).
+        return_status: also return ``status [B]`` uint8 (``STATUS_*``): which problems were not
+            solved (their outputs are the last iterate and their gradients are zero).
 
     Returns:
         ``X [B, T, 4]`` with ``X[:, 0] = x0`` and ``U [B, T, 2]`` (plus ``status`` if asked), all
-        float32 or float64 as the inputs (every input must have the same dtype and device).
+        float32 or float64 as the inputs (every input must have the same dtype and device);
+        always finite for finite inputs. Outcomes are also counted in :func:`mpc_failures`.
     """
     if backend not in ("auto", "rust", "torch"):
         raise ValueError(f"backend: expected 'auto', 'rust' or 'torch', got {backend!r}")
@@ -362,12 +418,17 @@ def mpc_solve(
     if backend == "rust" and not on_cpu:
         raise ValueError(f"backend: 'rust' needs CPU tensors, got {ts['x0'].device}")
     if backend == "torch" or (backend == "auto" and not on_cpu):
+        gate = None
+        if torch.is_grad_enabled() and any(v.requires_grad for v in ts.values()):
+            gate = _Gate()
+            ts = dict(zip(ts, _ZeroRows.apply(gate, *ts.values()), strict=True))
         x, u, status = _solve_torch(ts, float(dt), bounds, int(max_iter))
-        if bool(_unsolved(status).any()) and (x.requires_grad or u.requires_grad):
-            x, u = _NanUnsolved.apply(x, u, status)
+        if gate is not None:
+            gate.bad = status != STATUS_OK
     else:
         args = [ts[k] for k in _SHAPES]
         x, u, status = _MpcRust.apply(*args, float(dt), *bounds, int(max_iter))
+    _record_status(status)
     _warn_status(status)
     return (x, u, status) if return_status else (x, u)
 
@@ -665,7 +726,9 @@ def _solve_torch_f64(ts, dt, bounds, max_iter, out_tol):
             x = x.index_put((idx,), _rollout(sub(x0), u_c, sub(a), sub(bm)))
             status = status.index_put((idx,), st)
     if not bool(pd.all()):
-        nan = torch.tensor(float("nan"), dtype=x.dtype, device=x.device)
-        x = torch.where(pd[:, None, None], x, nan)
-        u = torch.where(pd[:, None, None], u, nan)
+        # No optimum: U = 0 and its rollout (as the Rust core), finite, marked STATUS_NOT_PD.
+        coast = torch.zeros_like(u)
+        keep = pd[:, None, None]
+        x = torch.where(keep, x, _rollout(x0, coast, a, bm))
+        u = torch.where(keep, u, coast)
     return x, u, status

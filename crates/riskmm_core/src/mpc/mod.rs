@@ -37,6 +37,12 @@
 //!   final active set (the same adjoint, with the active constraints as homogeneous equalities).
 //!   The backward pass reuses the stored factors: the Riccati one, and for the problems that went
 //!   through the active set, the condensed Hessian's Cholesky factor.
+//! * Training safety: a problem that was not solved (iteration cap, infeasible, Hessian not PD)
+//!   returns finite outputs (its last iterate, marked by its status) and an exactly zero gradient
+//!   when its status is passed to [`backward`]; so is a solved problem whose adjoint fails. Its
+//!   point is not an optimum, so it has no implicit gradient, and a NaN one would reach every
+//!   shared weight of the network through the optimiser step. Every other problem's gradient is
+//!   unchanged (problems are independent).
 //!
 //! Sign convention of the multipliers: Lagrangian `f + Σ λ_{k+1}ᵀ(A_k X_k + B_k U_k − X_{k+1}) +
 //! λ_0ᵀ(x0 − X_0) + Σ μᵢ (nᵢᵀ z − bᵢ)`, so `λ_0 = ∂f*/∂x0` and `μ ≤ 0` for active bounds.
@@ -72,7 +78,8 @@ pub const STATUS_MAX_ITER: u8 = 1;
 /// returned point is the last iterate.
 pub const STATUS_INFEASIBLE: u8 = 2;
 /// A stage control Hessian or the condensed Hessian was not positive definite (Q not PSD or R not
-/// PD, or overflow); outputs of that problem are NaN.
+/// PD, or overflow): no optimum exists; the outputs are the last finite U iterate (else U = 0) and
+/// its rollout, never NaN.
 pub const STATUS_NOT_PD: u8 = 3;
 
 /// The float types the solver runs in (f32, f64).
@@ -239,6 +246,10 @@ pub struct SolutionView<'a, T> {
     pub active: &'a [u8],
     /// `Solution::cond`, or empty (then the backward pass re-forms the factor where needed).
     pub cond: &'a [f64],
+    /// `Solution::status` `[B]`, or empty (every problem solved). A problem whose status is not
+    /// `STATUS_OK` gets an exactly zero gradient (it has no implicit gradient, and a NaN one
+    /// would poison every shared weight).
+    pub status: &'a [u8],
 }
 
 impl<T> Solution<T> {
@@ -250,6 +261,7 @@ impl<T> Solution<T> {
             factor: &self.factor,
             active: &self.active,
             cond: &self.cond,
+            status: &self.status,
         }
     }
 }
@@ -264,6 +276,9 @@ pub struct Grads<T> {
     pub h: Vec<T>,
     pub v_ref: Vec<T>,
     pub wheelbase: Vec<T>,
+    /// `[B]`: 1 where the problem was solved but its adjoint could not be (a singular KKT system
+    /// at a degenerate active set); that problem's gradient is zero.
+    pub adjoint_failed: Vec<u8>,
 }
 
 /// Number of bound slots per problem for horizon `t`: `4T + 2(T − 1)`.
@@ -620,10 +635,8 @@ fn solve_one<T: Real>(
     let t = p.horizon;
     let one = One::wide(p, i, inp);
     if !one.factorise(fac) {
-        for s in [&mut *x, &mut *u, &mut *lam] {
-            s.fill(f64::NAN);
-        }
-        return STATUS_NOT_PD;
+        // No optimum exists; `u` is still all zeros: the coasting rollout.
+        return not_pd(&one, x, u, lam);
     }
     one.linear_solve(fac, one.x0, one.g, one.h, x, u);
     if let Some(bd) = bounds {
@@ -640,10 +653,7 @@ fn solve_one<T: Real>(
             let c = cond.get_or_insert_with(|| Condensed::new(t));
             let st = solve_constrained(&one, &cons, bd.max_iter, c, x, u, mu, act);
             if st == STATUS_NOT_PD {
-                for s in [&mut *x, &mut *u, &mut *lam] {
-                    s.fill(f64::NAN);
-                }
-                return st;
+                return not_pd(&one, x, u, lam);
             }
             lfac.copy_from_slice(c.factor());
             one.costates(one.g, x, Some((mu, act)), lam);
@@ -652,6 +662,23 @@ fn solve_one<T: Real>(
     }
     one.costates(one.g, x, None, lam);
     STATUS_OK
+}
+
+/// Outputs of a problem whose Hessian is not positive definite (no optimum exists): the last
+/// finite iterate of U (the unconstrained Riccati solution or the active set's, else zeros) and
+/// its rollout, so that nothing non-finite leaves the solver; `lam` zero (unused: the backward
+/// pass gives such a problem a zero gradient).
+fn not_pd(one: &One<'_, f64>, x: &mut [f64], u: &mut [f64], lam: &mut [f64]) -> u8 {
+    if !u.iter().all(|v| v.is_finite()) {
+        u.fill(0.0);
+    }
+    one.rollout(u, x);
+    if !x.iter().all(|v| v.is_finite()) {
+        u.fill(0.0);
+        one.rollout(u, x);
+    }
+    lam.fill(0.0);
+    STATUS_NOT_PD
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -683,7 +710,9 @@ fn solve_constrained<T: Real>(
 /// Gradients of a loss with incoming gradients `grad_x [B, T, 4]` (∂L/∂X, including X_0 = x0,
 /// which passes straight to x0) and `grad_u [B, T, 2]`, at the solution `sol` of `p`; computed in
 /// f64 (module docs). NaN / inf in the incoming gradients propagate (as in any torch op): they
-/// reach the gradients of their own problem only.
+/// reach the gradients of their own problem only. A problem that was not solved (`sol.status`
+/// not OK) or whose adjoint fails (`Grads::adjoint_failed`) gets exactly zero gradients, whatever
+/// its incoming gradients; the others are unaffected.
 pub fn backward<T: Real>(
     p: &Problem<'_, T>,
     sol: &SolutionView<'_, T>,
@@ -705,6 +734,9 @@ pub fn backward<T: Real>(
     if !sol.cond.is_empty() {
         check_len("cond", sol.cond, &[b, 4, t, t], "[B, 2T, 2T]")?;
     }
+    if !sol.status.is_empty() {
+        check_len("status", sol.status, &[b], "[B]")?;
+    }
     // Sizes of validated inputs: no overflow; allocated fallibly all the same.
     let z = |n: usize| try_filled(n, T::zero(), "gradients");
     let mut gr = Grads {
@@ -715,6 +747,7 @@ pub fn backward<T: Real>(
         h: z(b * t * 2)?,
         v_ref: z(b * t)?,
         wheelbase: z(b)?,
+        adjoint_failed: try_filled(b, 0u8, "adjoint_failed")?,
     };
     if b == 0 {
         return Ok(gr);
@@ -744,6 +777,7 @@ pub fn backward<T: Real>(
         .zip(gr.h.par_chunks_mut(2 * t))
         .zip(gr.v_ref.par_chunks_mut(t))
         .zip(gr.wheelbase.par_iter_mut())
+        .zip(gr.adjoint_failed.par_iter_mut())
         .enumerate()
         .with_min_len(MIN_PROBLEMS_PER_TASK)
         .for_each_init(
@@ -762,7 +796,10 @@ pub fn backward<T: Real>(
                 act: Vec::with_capacity(m),
                 cond: None,
             },
-            |s, (i, ((((((gx0, gq), grr), gg), gh), gv), gl))| {
+            |s, (i, (((((((gx0, gq), grr), gg), gh), gv), gl), failed))| {
+                if sol.status.get(i).is_some_and(|&st| st != STATUS_OK) {
+                    return; // not solved: the gradient stays exactly zero
+                }
                 let one = One::wide(p, i, &mut s.inp);
                 let gxi = wide(&grad_x[4 * t * i..4 * t * (i + 1)], &mut s.gx);
                 let gui = wide(&grad_u[2 * t * i..2 * t * (i + 1)], &mut s.gu);
@@ -815,10 +852,8 @@ pub fn backward<T: Real>(
                     };
                     let ok = ok && c.adjoint(&cons, &s.act, &s.qadj, &mut s.du, &mut s.dmu);
                     if !ok {
-                        for out in [&mut *gx0, &mut *gq, &mut *grr, &mut *gg, &mut *gh, &mut *gv] {
-                            out.fill(T::c(f64::NAN));
-                        }
-                        *gl = T::c(f64::NAN);
+                        // Nothing was written to this problem's gradients yet: they stay zero.
+                        *failed = 1;
                         return;
                     }
                     // dX from x0 = 0.

@@ -507,3 +507,60 @@ fn zero_speed_and_nearly_singular_r_stay_finite() {
         assert!(v.iter().all(|x| x.is_finite()));
     }
 }
+
+/// An infeasible problem (v0 = 40 m/s, v_max = 10, |a| ≤ 1) keeps finite outputs and gets zero
+/// gradients, even with NaN incoming; the other problems' gradients are those of the batch
+/// without it. A Hessian that is not PD gives the coasting rollout.
+#[test]
+fn unsolved_problems_get_zero_gradients() {
+    let (b, t) = (3, 6);
+    let mut d = Data::random(b, t, 21);
+    d.x0[4 + 1] = 40.0;
+    let vmax = vec![10.0; b];
+    let (lo, hi) = (vec![-1.0; b * t * 2], vec![1.0; b * t * 2]);
+    let bd = Bounds {
+        v_max: Some(&vmax),
+        u_min: Some(&lo),
+        u_max: Some(&hi),
+        max_iter: DEFAULT_MAX_ITER,
+    };
+    let s = solve(&d.problem(), Some(&bd)).unwrap();
+    assert_eq!(s.status, vec![STATUS_OK, STATUS_INFEASIBLE, STATUS_OK]);
+    assert!(s.x.iter().chain(&s.u).all(|v| v.is_finite()));
+    let mut wx: Vec<f64> = (0..b * t * 4).map(|i| (i as f64 * 0.37).sin()).collect();
+    let wu: Vec<f64> = (0..b * t * 2).map(|i| (i as f64 * 0.11).cos()).collect();
+    let all = backward(
+        &d.problem(),
+        &SolutionView {
+            status: &[],
+            ..s.view()
+        },
+        &wx,
+        &wu,
+    )
+    .unwrap();
+    wx[4 * t + 3] = f64::NAN;
+    let gr = backward(&d.problem(), &s.view(), &wx, &wu).unwrap();
+    for (g, a, n) in [
+        (&gr.q, &all.q, 16 * t),
+        (&gr.x0, &all.x0, 4),
+        (&gr.v_ref, &all.v_ref, t),
+        (&gr.wheelbase, &all.wheelbase, 1),
+    ] {
+        assert!(g[n..2 * n].iter().all(|&v| v == 0.0));
+        assert_eq!(&g[..n], &a[..n]);
+        assert_eq!(&g[2 * n..], &a[2 * n..]);
+    }
+    assert_eq!(gr.adjoint_failed, vec![0; b]);
+
+    let mut r = d.r.clone();
+    r[4 * t..4 * t + 4].copy_from_slice(&[-1.0, 0.0, 0.0, -1.0]);
+    let p = Problem {
+        r: &r,
+        ..d.problem()
+    };
+    let s = solve(&p, None).unwrap();
+    assert_eq!(s.status[1], STATUS_NOT_PD);
+    assert!(s.u[2 * t..4 * t].iter().all(|&v| v == 0.0));
+    assert!(s.x.iter().all(|v| v.is_finite()));
+}
