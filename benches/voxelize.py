@@ -1,17 +1,25 @@
-"""Voxelisation benchmark: riskmm vs spconv 2.x CPU ``PointToVoxel`` vs a vectorised numpy
-implementation of the same semantics, in one run, on
+"""Voxelisation benchmark, in one run, on
 
 * one 64-beam-like LiDAR sweep (~100k points), and
-* a 20-cloud V2X sample (4 agents x 5 history frames), which riskmm voxelises with one
-  ``voxelize_batch`` call and the others cloud by cloud (spconv's CPU op takes one cloud).
+* a 20-cloud V2X sample (4 agents x 5 history frames), which riskmm voxelises with one batch call
+  and the others cloud by cloud (spconv's CPU op takes one cloud):
 
-Outputs are checked identical before timing. Run: ``python benches/voxelize.py``.
+riskmm's dynamic voxeliser (``voxelize_dynamic`` / ``voxelize_dynamic_batch``: coords + each
+point's voxel, no padding; the model's input path) against spconv 2.x's CPU ``PointToVoxel``
+(its plain call, and ``generate_voxel_with_id``, which also returns the point -> voxel map that
+equals riskmm's), riskmm's padded ``voxelize`` (the path the sample builder used so far), a
+vectorised numpy implementation and the torch twins. Outputs are checked identical before timing.
+
+Timing is round-robin: every repeat runs each implementation once, in turn, and the medians are
+compared, so load from other processes on a shared machine hits all of them alike.
+
+Run: ``PYTHONPATH=python python benches/voxelize.py`` (after ``PROFILE=release
+tools/dev_build.sh``); ``--no-write`` prints only.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -19,20 +27,15 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _results import machine, median_time, write_section  # noqa: E402
-from riskmm import ops  # noqa: E402
+from _results import machine, write_section  # noqa: E402
+from riskmm import _core, ops  # noqa: E402
 
 VOXEL_SIZE = (0.4, 0.4, 4.0)
 PC_RANGE = (-70.4, -40.0, -3.0, 70.4, 40.0, 1.0)
 MAX_POINTS, MAX_VOXELS = 32, 32000
 GOAL_NOTE = (
-    "Goals were ≥ 3× spconv on one cloud and ≥ 5× on the batch. Measured on a quiet machine"
-    " they are missed: spconv's CPU loop is already tight (one sequential pass into "
-    "preallocated buffers), the ordered voxel-numbering pass is sequential in both, and "
-    "both must write the same padded [M, 32, 4] output (the 20-cloud batch is 121 MB), so "
-    "the batch is bound by memory bandwidth and page faults, not compute. Earlier runs that"
-    " showed 5-7× were taken while other jobs loaded the machine, which slowed spconv's "
-    "single thread more than riskmm's two."
+    "Goal (issue 8): dynamic voxelisation >= 5x spconv's PointToVoxel on the one-cloud and the "
+    "20-cloud case."
 )
 
 
@@ -108,15 +111,31 @@ def check_equal(a, b, what):
             raise AssertionError(f"{what}: outputs differ")
 
 
+def round_robin(fns: dict, repeat: int, warmup: int = 2) -> dict:
+    """Median wall time (s) of each ``fns[label]()``, the implementations run in turn."""
+    import statistics
+    import time
+
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict = {k: [] for k in fns}
+    for _ in range(repeat):
+        for label, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[label].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--repeat", type=int, default=15)
+    parser.add_argument("--repeat", type=int, default=25)
     parser.add_argument("--no-write", action="store_true", help="print only")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    kw = dict(
-        voxel_size=VOXEL_SIZE, pc_range=PC_RANGE, max_points=MAX_POINTS, max_voxels=MAX_VOXELS
-    )
+    grid = dict(voxel_size=VOXEL_SIZE, pc_range=PC_RANGE)
+    kw = dict(**grid, max_points=MAX_POINTS, max_voxels=MAX_VOXELS)
     gen = spconv_generator()
 
     one = lidar_sweep(rng)
@@ -124,73 +143,100 @@ def main() -> None:
     clouds = [lidar_sweep(rng, azimuths=1024) for _ in range(20)]
     clouds_t = [torch.from_numpy(c) for c in clouds]
 
-    # Identical outputs first.
+    # Identical outputs first: padded path vs numpy and spconv, dynamic path vs padded coords,
+    # spconv's coords and its point -> voxel map, and the twins.
     ours = ops.voxelize(one_t, **kw)
     check_equal(ours, numpy_voxelize(one, *kw.values()), "numpy vs riskmm (one cloud)")
+    dyn = ops.voxelize_dynamic(one_t, **grid)
+    check_equal(dyn, ops.voxelize_dynamic_torch(one_t, **grid), "dynamic twin (one cloud)")
+    check_equal(dyn[:1], ours[1:2], "dynamic vs padded coords (one cloud)")
     if gen is not None:
         check_equal(ours, gen(one_t), "spconv vs riskmm (one cloud)")
+        _, sc, _, spv = gen.generate_voxel_with_id(one_t)
+        check_equal(dyn, (sc, spv), "spconv generate_voxel_with_id vs dynamic (one cloud)")
     batch = ops.voxelize_batch(clouds_t, **kw)
-    m = 0
+    dyn_batch = ops.voxelize_dynamic_batch(clouds_t, **grid)
+    check_equal(dyn_batch[:1], batch[1:2], "dynamic vs padded coords (batch)")
+    m, n0 = 0, 0
     for b, c in enumerate(clouds_t):
         v, crd, n = ops.voxelize(c, **kw)
         check_equal(
             (v, crd), (batch[0][m : m + len(v)], batch[1][m : m + len(v), 1:]), f"batch {b}"
         )
+        pv = dyn_batch[1][n0 : n0 + len(c)]
         if gen is not None:
             check_equal((v, crd, n), gen(c), f"spconv vs riskmm (cloud {b})")
+            spv = gen.generate_voxel_with_id(c)[3]
+            check_equal((torch.where(pv >= 0, pv - m, pv),), (spv,), f"spconv ids (cloud {b})")
         m += len(v)
+        n0 += len(c)
 
-    rows = []
-
-    def timed(label, fn_one, fn_batch):
-        t1 = median_time(fn_one, repeat=args.repeat) if fn_one else math.nan
-        t20 = median_time(fn_batch, repeat=args.repeat) if fn_batch else math.nan
-        rows.append((label, t1, t20))
-
-    timed(
-        "riskmm (Rust)",
-        lambda: ops.voxelize(one_t, **kw),
-        lambda: ops.voxelize_batch(clouds_t, **kw),
-    )
+    impl = {
+        "riskmm `voxelize_dynamic` (Rust)": (
+            lambda: ops.voxelize_dynamic(one_t, **grid),
+            lambda: ops.voxelize_dynamic_batch(clouds_t, **grid),
+        ),
+        "riskmm `voxelize` (Rust, padded [M, 32, 4])": (
+            lambda: ops.voxelize(one_t, **kw),
+            lambda: ops.voxelize_batch(clouds_t, **kw),
+        ),
+    }
     if gen is not None:
-        timed(
-            "spconv 2.x PointToVoxel (CPU)", lambda: gen(one_t), lambda: [gen(c) for c in clouds_t]
+        impl["spconv 2.x PointToVoxel (CPU, padded)"] = (
+            lambda: gen(one_t),
+            lambda: [gen(c) for c in clouds_t],
         )
-    timed(
-        "numpy (vectorised, same semantics)",
+        impl["spconv 2.x PointToVoxel.generate_voxel_with_id (CPU)"] = (
+            lambda: gen.generate_voxel_with_id(one_t),
+            lambda: [gen.generate_voxel_with_id(c) for c in clouds_t],
+        )
+    impl["numpy (vectorised, padded, same semantics)"] = (
         lambda: numpy_voxelize(one, *kw.values()),
         lambda: [numpy_voxelize(c, *kw.values()) for c in clouds],
     )
-    timed(
-        "riskmm torch twin (CPU)",
-        lambda: ops.voxelize_torch(one_t, **kw),
-        lambda: [ops.voxelize_torch(c, **kw) for c in clouds_t],
+    impl["riskmm `voxelize_dynamic_torch` (twin, CPU)"] = (
+        lambda: ops.voxelize_dynamic_torch(one_t, **grid),
+        lambda: [ops.voxelize_dynamic_torch(c, **grid) for c in clouds_t],
     )
+    t1 = round_robin({k: f for k, (f, _) in impl.items()}, args.repeat)
+    t20 = round_robin({k: f for k, (_, f) in impl.items()}, max(5, args.repeat // 3))
 
-    ref1, ref20 = rows[0][1], rows[0][2]
+    ref = next(iter(impl))
     n20 = sum(len(c) for c in clouds)
     lines = [
-        "## Voxelisation (`riskmm.ops.voxelize` / `voxelize_batch`)",
+        "## Voxelisation (`riskmm.ops.voxelize_dynamic` / `voxelize` and their batch forms)",
         "",
-        f"Command: `python benches/voxelize.py` — {machine()}.",
-        f"Grid {VOXEL_SIZE} m over {PC_RANGE}, max_points {MAX_POINTS}, max_voxels {MAX_VOXELS}. "
-        f"One cloud: {len(one)} points ({len(ours[0])} voxels). Batch: 20 clouds, {n20} points "
-        f"({len(batch[0])} voxels); riskmm uses one `voxelize_batch` call, the others loop. "
-        "Outputs checked identical to riskmm before timing. Medians of "
-        f"{args.repeat} runs.",
+        f"Command: `PYTHONPATH=python python benches/voxelize.py` (after `PROFILE=release "
+        f"tools/dev_build.sh`) — {machine()}, riskmm pool {_core.num_threads()} threads.",
+        f"Grid {VOXEL_SIZE} m over {PC_RANGE}; padded paths max_points {MAX_POINTS}, max_voxels "
+        f"{MAX_VOXELS}. One cloud: {len(one)} points ({len(dyn[0])} voxels). Batch: 20 clouds, "
+        f"{n20} points ({len(dyn_batch[0])} voxels); riskmm uses one batch call, the others "
+        "loop. The dynamic path returns coords [M, 3|4] and point_voxel [N]; spconv's "
+        "`generate_voxel_with_id` returns the same map (checked equal) plus the padded voxels. "
+        f"Outputs checked identical before timing. Medians of {args.repeat} (one cloud) / "
+        f"{max(5, args.repeat // 3)} (batch) round-robin runs.",
         "",
-        "| implementation | one cloud (ms) | ratio | 20 clouds (ms) | ratio |",
+        "| implementation | one cloud (ms) | × | 20 clouds (ms) | × |",
         "|---|---:|---:|---:|---:|",
     ]
-    for label, t1, t20 in rows:
-        one_ms, batch_ms = t1 * 1e3, t20 * 1e3
+    for label in impl:
+        a, b = t1[label], t20[label]
         lines.append(
-            f"| {label} | {one_ms:.2f} | {t1 / ref1:.1f}x | {batch_ms:.2f} | {t20 / ref20:.1f}x |"
+            f"| {label} | {a * 1e3:.2f} | {a / t1[ref]:.1f}x | {b * 1e3:.2f} | "
+            f"{b / t20[ref]:.1f}x |"
         )
-    lines.append("")
-    lines.append("Ratio = time / riskmm time (higher means riskmm is that many times faster).")
-    lines.append("")
-    lines.append(GOAL_NOTE)
+    lines += [
+        "",
+        "× = time / riskmm `voxelize_dynamic` time (how many times faster the dynamic path is).",
+        "",
+        GOAL_NOTE,
+    ]
+    if gen is not None:
+        sp = "spconv 2.x PointToVoxel (CPU, padded)"
+        lines.append(
+            f"This run: {t1[sp] / t1[ref]:.1f}x (one cloud) and {t20[sp] / t20[ref]:.1f}x "
+            "(20 clouds) against spconv's plain call."
+        )
     text = "\n".join(lines)
     print(text)
     if not args.no_write:

@@ -619,18 +619,22 @@ def test_voxelize_dynamic_coords_equal_spconv(points):
         max_num_voxels=10**5,
         max_num_points_per_voxel=1,
     )
-    _, expect, _ = gen(torch.from_numpy(finite))
-    coords, _ = ops.voxelize_dynamic(torch.from_numpy(points), voxel_size=VS, pc_range=PR)
+    _, expect, _, expect_pv = gen.generate_voxel_with_id(torch.from_numpy(finite))
+    coords, pv = ops.voxelize_dynamic(torch.from_numpy(points), voxel_size=VS, pc_range=PR)
     assert torch.equal(coords, expect)
+    # spconv's point -> voxel map (its pc_voxel_id) is ours on the finite points.
+    assert torch.equal(pv[torch.from_numpy(np.isfinite(points).all(1))], expect_pv)
 
 
 @pytest.mark.skipif(_spconv() is None, reason="spconv is not installed (pip install riskmm[bench])")
 def test_voxelize_dynamic_coords_equal_spconv_on_a_lidar_sized_cloud():
     pts = _sweep(100_000, 2)
     vs, pr = [0.16, 0.16, 4.0], [-70.4, -40.0, -3.0, 70.4, 40.0, 1.0]
-    _, expect, _ = _spconv()(vs, pr, 4, 10**6, 1)(torch.from_numpy(pts))
+    gen = _spconv()(vs, pr, 4, 10**6, 1)
+    _, expect, _, expect_pv = gen.generate_voxel_with_id(torch.from_numpy(pts))
     coords, pv = ops.voxelize_dynamic(torch.from_numpy(pts), voxel_size=vs, pc_range=pr)
-    assert torch.equal(coords, expect) and int((pv >= 0).sum()) > 80_000
+    assert torch.equal(coords, expect) and torch.equal(pv, expect_pv)
+    assert int((pv >= 0).sum()) > 80_000
 
 
 # ------------------------------------------------------------------------------------------------

@@ -241,6 +241,31 @@ fn dynamic_to_py(
     ))
 }
 
+/// Phase 1 of the dynamic voxeliser (`dynvox::point_cells`) on the arrays themselves, with the
+/// GIL held: it is the only pass that reads the points, so it takes the place of the copy the
+/// other ops make before releasing the GIL (and writes 8 bytes a point instead of 4·F).
+/// Non-contiguous arrays are copied first.
+fn dynamic_cells(
+    py: Python<'_>,
+    clouds: &[PyReadonlyArray2<'_, f32>],
+    f: usize,
+    cfg: &VoxelConfig,
+) -> PyResult<dynvox::PointCells> {
+    let copies: Vec<Option<Vec<f32>>> = clouds
+        .iter()
+        .map(|c| c.as_slice().is_err().then(|| owned(c)))
+        .collect();
+    let slices: Vec<&[f32]> = clouds
+        .iter()
+        .zip(&copies)
+        .map(|(c, copy)| match copy {
+            Some(v) => v.as_slice(),
+            None => c.as_slice().unwrap_or(&[]),
+        })
+        .collect();
+    Ok(pool(py)?.install(|| dynvox::point_cells(&slices, f, cfg))?)
+}
+
 /// voxelize_dynamic(points [N, F] f32, voxel_size, pc_range)
 ///   -> (coords [M, 3] i32 (z, y, x), point_voxel [N] i64)
 #[pyfunction]
@@ -252,8 +277,8 @@ fn voxelize_dynamic<'py>(
 ) -> PyResult<DynamicArrays<'py>> {
     let cfg = VoxelConfig::dynamic(voxel_size, pc_range)?;
     let f = points.shape()[1];
-    let pts = owned(&points);
-    let v = detached(py, || dynvox::voxelize_dynamic(&pts, f, &cfg))?;
+    let pc = dynamic_cells(py, std::slice::from_ref(&points), f, &cfg)?;
+    let v = detached(py, || dynvox::number_cloud(pc, &cfg))?;
     dynamic_to_py(py, v, 3)
 }
 
@@ -278,11 +303,8 @@ fn voxelize_dynamic_batch<'py>(
         )
         .into());
     }
-    let owned: Vec<Vec<f32>> = clouds.iter().map(owned).collect();
-    let v = detached(py, || {
-        let refs: Vec<&[f32]> = owned.iter().map(|c| c.as_slice()).collect();
-        dynvox::voxelize_dynamic_batch(&refs, f, &cfg)
-    })?;
+    let pc = dynamic_cells(py, &clouds, f, &cfg)?;
+    let v = detached(py, || dynvox::number_batch(pc, &cfg))?;
     dynamic_to_py(py, v, 4)
 }
 

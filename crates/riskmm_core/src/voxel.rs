@@ -54,6 +54,141 @@ pub struct VoxelConfig {
     /// Voxels kept per cloud.
     pub max_voxels: usize,
     grid: [u64; 3],
+    kernel: CellKernel,
+}
+
+/// The cell of a point, computed without branches: linear index `(z·gy + y)·gx + x`, or −1
+/// for a dropped point (outside the grid, or a non-finite feature: NaN fails the range tests,
+/// ±inf lands outside).
+///
+/// Per axis `q = (p − min) / size` in f32, as spconv; `floor(q) >= 0` iff `q >= 0`, `floor(q) < g`
+/// iff `q < g` (g an integer), and for `q >= 0` truncation is floor: spconv's cells without calling
+/// `floorf` (a libm call on baseline x86-64). All three axes are computed and the result selected
+/// at the end, so clouds where many points fall outside the grid cost no mispredictions; `q` is
+/// clamped into `[0, g − 1]` before the integer conversion, so the index of a dropped point is
+/// garbage but never overflows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct CellKernel {
+    lo: [f32; 3],
+    size: [f32; 3],
+    /// `g` as f32.
+    g: [f32; 3],
+    /// The largest f32 ≤ `g − 1`.
+    g_last: [f32; 3],
+    /// `[1, gx, gx·gy]`.
+    stride: [i64; 3],
+    /// `[1, gx, gx·gy]` as f32, used when the grid has at most 2^24 cells (then every cell
+    /// index is exact in f32, and the index is a float dot product instead of 64-bit integer
+    /// multiplies, which baseline x86-64 vectorises badly).
+    stride_f: Option<[f32; 3]>,
+}
+
+impl CellKernel {
+    fn new(voxel_size: [f32; 3], pc_range: [f32; 6], grid: [u64; 3]) -> Self {
+        let last = |g: u64| {
+            let m = (g - 1) as f32;
+            // (g − 1) as f32 may round up (g > 2^24): step down to stay inside the grid.
+            if m as u64 > g - 1 {
+                f32::from_bits(m.to_bits() - 1)
+            } else {
+                m
+            }
+        };
+        CellKernel {
+            lo: [pc_range[0], pc_range[1], pc_range[2]],
+            size: voxel_size,
+            g: grid.map(|g| g as f32),
+            g_last: grid.map(last),
+            stride: [1, grid[0] as i64, (grid[0] * grid[1]) as i64],
+            stride_f: (grid[0] * grid[1] * grid[2] <= 1 << 24)
+                .then(|| [1.0, grid[0] as f32, (grid[0] * grid[1]) as f32]),
+        }
+    }
+
+    /// [`Self::cell`] for grids of at most 2^24 cells (`stride_f`), same result.
+    #[inline(always)]
+    fn cell_small(&self, p: &[f32], stride_f: &[f32; 3]) -> i64 {
+        let mut inside = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
+        let mut lin = 0.0f32;
+        for a in 0..3 {
+            let q = (p[a] - self.lo[a]) / self.size[a];
+            inside &= (q >= 0.0) & (q < self.g[a]);
+            let qc = if q > 0.0 { q } else { 0.0 };
+            let qc = if qc < self.g_last[a] {
+                qc
+            } else {
+                self.g_last[a]
+            };
+            // SAFETY: qc is finite and in [0, g − 1] ⊂ [0, 2^24], representable as i32.
+            let c = unsafe { qc.to_int_unchecked::<i32>() } as f32;
+            // Integers below 2^24: exact.
+            lin += c * stride_f[a];
+        }
+        // SAFETY: lin is an integer in [0, 2^24).
+        let lin = unsafe { lin.to_int_unchecked::<i32>() };
+        if inside {
+            i64::from(lin)
+        } else {
+            -1
+        }
+    }
+
+    /// The cell of the point `p` (`p.len()` ≥ 3).
+    #[inline(always)]
+    pub(crate) fn cell(&self, p: &[f32]) -> i64 {
+        let mut inside = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
+        let mut lin = 0i64;
+        for a in 0..3 {
+            let q = (p[a] - self.lo[a]) / self.size[a];
+            inside &= (q >= 0.0) & (q < self.g[a]);
+            // max / min written as selects (maxss / minss); NaN goes to 0.
+            let qc = if q > 0.0 { q } else { 0.0 };
+            let qc = if qc < self.g_last[a] {
+                qc
+            } else {
+                self.g_last[a]
+            };
+            // SAFETY: qc is finite and in [0, g − 1] ⊂ [0, 1e9], so it is representable as i32.
+            let c = unsafe { qc.to_int_unchecked::<i32>() };
+            lin += i64::from(c) * self.stride[a];
+        }
+        if inside {
+            lin
+        } else {
+            -1
+        }
+    }
+
+    /// Cells of the rows of `points` (`[N, f]` row-major) into `out` (`[N]`), serially.
+    pub(crate) fn fill(&self, points: &[f32], f: usize, out: &mut [i64]) {
+        // With F known at compile time the row has a fixed length: no bounds checks, and the
+        // finiteness test of the extra features is unrolled.
+        match f {
+            3 => self.fill_fixed::<3>(points, out),
+            4 => self.fill_fixed::<4>(points, out),
+            5 => self.fill_fixed::<5>(points, out),
+            _ => {
+                for (d, p) in out.iter_mut().zip(points.chunks_exact(f)) {
+                    *d = self.cell(p);
+                }
+            }
+        }
+    }
+
+    fn fill_fixed<const F: usize>(&self, points: &[f32], out: &mut [i64]) {
+        match &self.stride_f {
+            Some(sf) => {
+                for (d, p) in out.iter_mut().zip(points.chunks_exact(F)) {
+                    *d = self.cell_small(p, sf);
+                }
+            }
+            None => {
+                for (d, p) in out.iter_mut().zip(points.chunks_exact(F)) {
+                    *d = self.cell(p);
+                }
+            }
+        }
+    }
 }
 
 impl VoxelConfig {
@@ -77,18 +212,21 @@ impl VoxelConfig {
             max_points,
             max_voxels,
             grid,
+            kernel: CellKernel::new(voxel_size, pc_range, grid),
         })
     }
 
     /// The grid alone, without caps (every in-grid point is kept, any number of voxels): the
     /// configuration of the dynamic voxeliser and of the point-feature ops.
     pub fn dynamic(voxel_size: [f32; 3], pc_range: [f32; 6]) -> Result<Self> {
+        let grid = grid_of(voxel_size, pc_range)?;
         Ok(Self {
             voxel_size,
             pc_range,
             max_points: usize::MAX,
             max_voxels: usize::MAX,
-            grid: grid_of(voxel_size, pc_range)?,
+            grid,
+            kernel: CellKernel::new(voxel_size, pc_range, grid),
         })
     }
 
@@ -108,31 +246,15 @@ impl VoxelConfig {
     }
 
     /// Linear cell index `(z·gy + y)·gx + x` of one point as `i64`, or −1 for a dropped point
-    /// (outside the grid, or a non-finite feature: NaN fails the range tests, ±inf lands
-    /// outside). No branches: all three axes are computed and the result selected at the end,
-    /// so clouds where many points fall outside the grid cost no mispredictions.
+    /// (see [`CellKernel`]).
     #[inline(always)]
     pub(crate) fn cell_index(&self, p: &[f32]) -> i64 {
-        let finite = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
-        let mut inside = finite;
-        let mut c = [0i64; 3];
-        for (axis, ca) in c.iter_mut().enumerate() {
-            let q = (p[axis] - self.pc_range[axis]) / self.voxel_size[axis];
-            let g = self.grid[axis] as i64;
-            // floor(q) >= 0 iff q >= 0, floor(q) < g iff q < g (g an integer), and for q >= 0
-            // truncation is floor: spconv's cells without calling floorf (a libm call on
-            // baseline x86-64). NaN fails both tests.
-            inside &= (q >= 0.0) & (q < g as f32);
-            // Saturating cast, clamped into the grid so the index below never overflows; the
-            // value only matters when `inside`.
-            *ca = (q as i64).clamp(0, g - 1);
-        }
-        let lin = (c[2] * self.grid[1] as i64 + c[1]) * self.grid[0] as i64 + c[0];
-        if inside {
-            lin
-        } else {
-            -1
-        }
+        self.kernel.cell(p)
+    }
+
+    /// The per-point cell computation, with the grid's constants laid out for it.
+    pub(crate) fn kernel(&self) -> &CellKernel {
+        &self.kernel
     }
 
     /// `(z, y, x)` of a linear cell index.

@@ -10,9 +10,10 @@
 //!   [`super::pillar_point_features`] on the same points (same f32 arithmetic in the same order).
 //!
 //! The voxeliser works in the `i64` output buffer itself: a parallel pass writes each point's
-//! linear cell index there (or −1), then the numbering pass overwrites it in place with the voxel
-//! index. For one large cloud the numbering is parallel too ([`number_parallel`]); a batch runs its
-//! clouds in parallel, each numbered by one sequential pass right after its cells.
+//! linear cell index there (or −1) ([`point_cells`], the only pass that reads the points), then
+//! the numbering pass overwrites it in place with the voxel index ([`number_cloud`],
+//! [`number_batch`]). For one large cloud the numbering can be parallel too ([`number_parallel`]);
+//! a batch numbers its clouds in parallel, each by one sequential pass.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -42,36 +43,12 @@ pub struct DynamicVoxels {
     pub num_voxels: usize,
 }
 
-#[inline(always)]
-fn cell_i64(cfg: &VoxelConfig, p: &[f32]) -> i64 {
-    // < 2^62 (VoxelConfig's limit), or −1 = NO_VOXEL.
-    cfg.cell_index(p)
-}
-
 /// Pass 1 (parallel): each point's linear cell index (or −1) into `pv`.
 fn write_cells(points: &[f32], num_features: usize, cfg: &VoxelConfig, pv: &mut [i64]) {
-    // With F known at compile time the per-point slice has a fixed length: no bounds checks,
-    // and the finiteness test of the extra features is unrolled.
-    match num_features {
-        3 => write_cells_fixed::<3>(points, cfg, pv),
-        4 => write_cells_fixed::<4>(points, cfg, pv),
-        5 => write_cells_fixed::<5>(points, cfg, pv),
-        f => pv
-            .par_iter_mut()
-            .zip(points.par_chunks_exact(f))
-            .with_min_len(MIN_POINTS_PER_TASK)
-            .for_each(|(d, p)| *d = cell_i64(cfg, p)),
-    }
-}
-
-fn write_cells_fixed<const F: usize>(points: &[f32], cfg: &VoxelConfig, pv: &mut [i64]) {
-    pv.par_iter_mut()
-        .zip(points.par_chunks_exact(F))
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|(d, p)| {
-            let p: &[f32; F] = p.try_into().unwrap_or(&[0.0; F]);
-            *d = cell_i64(cfg, p);
-        });
+    let kernel = cfg.kernel();
+    pv.par_chunks_mut(MIN_POINTS_PER_TASK)
+        .zip(points.par_chunks(MIN_POINTS_PER_TASK * num_features))
+        .for_each(|(d, p)| kernel.fill(p, num_features, d));
 }
 
 /// Room for the voxel list: never more voxels than points or cells.
@@ -261,17 +238,62 @@ impl RowPtrU64 {
     }
 }
 
-/// Voxelises one cloud of `points.len() / num_features` points (row-major `[N, F]`) without
-/// padding: coords `[M, 3]` (z, y, x) and the voxel of each point (module docs).
-pub fn voxelize_dynamic(
-    points: &[f32],
+/// Each point's cell (or −1), for one cloud or several: the first of the voxeliser's two phases,
+/// and the only one that reads the points. The bindings run it before releasing the GIL, in place
+/// of the copy of the points other ops make (it writes 8 bytes a point, a copy would write 4·F,
+/// and the points are then never needed again); [`number_cloud`] / [`number_batch`] finish.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointCells {
+    /// `[ΣN_b]` linear cell indices (or −1), overwritten in place by the voxel indices.
+    cells: Vec<i64>,
+    /// `N_b` per cloud.
+    sizes: Vec<usize>,
+}
+
+/// Phase 1 of [`voxelize_dynamic`] / [`voxelize_dynamic_batch`] (see [`PointCells`]): the
+/// clouds are row-major `[N_b, F]`, all with the same F.
+pub fn point_cells(
+    clouds: &[&[f32]],
     num_features: usize,
     cfg: &VoxelConfig,
-) -> Result<DynamicVoxels> {
-    let n = check_points(points, num_features)?;
-    let mut pv: Vec<i64> = alloc_zeroed(n, "point_voxel")?;
-    write_cells(points, num_features, cfg, &mut pv);
-    let parallel = n >= PARALLEL_NUMBERING_MIN_POINTS && rayon::current_num_threads() > 1;
+) -> Result<PointCells> {
+    let mut sizes = try_with_capacity(clouds.len(), "clouds")?;
+    for cloud in clouds {
+        sizes.push(check_points(cloud, num_features)?);
+    }
+    if i32::try_from(clouds.len()).is_err() {
+        return Err(Error::invalid(
+            "clouds",
+            format!("at most {} clouds, got {}", i32::MAX, clouds.len()),
+        ));
+    }
+    // The clouds exist, so their total length does not overflow.
+    let total: usize = sizes.iter().sum();
+    let mut cells: Vec<i64> = alloc_zeroed(total, "point_voxel")?;
+    let mut parts: Vec<&mut [i64]> = try_with_capacity(clouds.len(), "clouds")?;
+    let mut rest: &mut [i64] = &mut cells;
+    for &n in &sizes {
+        let (head, tail) = rest.split_at_mut(n);
+        parts.push(head);
+        rest = tail;
+    }
+    parts
+        .into_par_iter()
+        .zip(clouds.par_iter())
+        .for_each(|(part, cloud)| write_cells(cloud, num_features, cfg, part));
+    Ok(PointCells { cells, sizes })
+}
+
+/// Phase 2 for one cloud: coords `[M, 3]` (z, y, x) and the voxel of each point.
+pub fn number_cloud(pc: PointCells, cfg: &VoxelConfig) -> Result<DynamicVoxels> {
+    if pc.sizes.len() != 1 {
+        return Err(Error::invalid(
+            "points",
+            format!("expected one cloud, got {}", pc.sizes.len()),
+        ));
+    }
+    let mut pv = pc.cells;
+    let parallel = pv.len() >= PARALLEL_NUMBERING_MIN_POINTS && rayon::current_num_threads() > 1;
     let cells = match parallel.then(|| number_parallel(&mut pv, cfg)).flatten() {
         Some(r) => r?,
         None => number_sequential(&mut pv, cfg)?,
@@ -286,47 +308,27 @@ pub fn voxelize_dynamic(
     })
 }
 
-/// Voxelises several clouds (each row-major `[N_b, F]`, same F) in parallel: coords `[M, 4]` as
-/// (cloud, z, y, x) with the voxels of cloud b after those of cloud b − 1, and `point_voxel`
-/// `[ΣN_b]` for the concatenation of the clouds, indexing into those coords.
-pub fn voxelize_dynamic_batch(
-    clouds: &[&[f32]],
-    num_features: usize,
-    cfg: &VoxelConfig,
-) -> Result<DynamicVoxels> {
-    let mut sizes = Vec::with_capacity(clouds.len());
-    for cloud in clouds {
-        sizes.push(check_points(cloud, num_features)?);
-    }
-    let total: usize = sizes.iter().sum();
-    if i32::try_from(clouds.len()).is_err() {
-        return Err(Error::invalid(
-            "clouds",
-            format!("at most {} clouds, got {}", i32::MAX, clouds.len()),
-        ));
-    }
-    let mut pv: Vec<i64> = alloc_zeroed(total, "point_voxel")?;
-    let mut parts: Vec<&mut [i64]> = Vec::with_capacity(clouds.len());
-    let mut rest: &mut [i64] = &mut pv;
+/// Phase 2 for a batch: coords `[M, 4]` (cloud, z, y, x), the voxels of cloud b after those of
+/// cloud b − 1, and each point's voxel in those coords. The clouds are numbered in parallel, each
+/// by one sequential pass.
+pub fn number_batch(pc: PointCells, cfg: &VoxelConfig) -> Result<DynamicVoxels> {
+    let PointCells { mut cells, sizes } = pc;
+    let mut parts: Vec<&mut [i64]> = try_with_capacity(sizes.len(), "clouds")?;
+    let mut rest: &mut [i64] = &mut cells;
     for &n in &sizes {
         let (head, tail) = rest.split_at_mut(n);
         parts.push(head);
         rest = tail;
     }
-    // Each cloud: its cells, then its sequential numbering while they are still in cache (the
-    // clouds are the parallelism); voxel indices local to the cloud.
-    let cells: Vec<Vec<u64>> = parts
+    // Voxel indices local to each cloud first.
+    let voxel_cells: Vec<Vec<u64>> = parts
         .par_iter_mut()
-        .zip(clouds.par_iter())
-        .map(|(part, cloud)| {
-            write_cells(cloud, num_features, cfg, part);
-            number_sequential(part, cfg)
-        })
+        .map(|part| number_sequential(part, cfg))
         .collect::<Result<_>>()?;
     // Offsets: voxels of cloud b follow those of clouds 0 … b − 1.
-    let mut offsets = Vec::with_capacity(cells.len());
+    let mut offsets = try_with_capacity(voxel_cells.len(), "clouds")?;
     let mut m = 0usize;
-    for c in &cells {
+    for c in &voxel_cells {
         offsets.push(m as i64);
         m += c.len();
     }
@@ -344,7 +346,7 @@ pub fn voxelize_dynamic_batch(
                 });
         });
     let mut coords = try_with_capacity(size_mul(m, 4, "coords")?, "coords")?;
-    for (b, c) in cells.iter().enumerate() {
+    for (b, c) in voxel_cells.iter().enumerate() {
         for &cell in c {
             coords.push(b as i32);
             coords.extend_from_slice(&cfg.zyx_of(cell));
@@ -352,9 +354,30 @@ pub fn voxelize_dynamic_batch(
     }
     Ok(DynamicVoxels {
         coords,
-        point_voxel: pv,
+        point_voxel: cells,
         num_voxels: m,
     })
+}
+
+/// Voxelises one cloud of `points.len() / num_features` points (row-major `[N, F]`) without
+/// padding: coords `[M, 3]` (z, y, x) and the voxel of each point (module docs).
+pub fn voxelize_dynamic(
+    points: &[f32],
+    num_features: usize,
+    cfg: &VoxelConfig,
+) -> Result<DynamicVoxels> {
+    number_cloud(point_cells(&[points], num_features, cfg)?, cfg)
+}
+
+/// Voxelises several clouds (each row-major `[N_b, F]`, same F) in parallel: coords `[M, 4]` as
+/// (cloud, z, y, x) with the voxels of cloud b after those of cloud b − 1, and `point_voxel`
+/// `[ΣN_b]` for the concatenation of the clouds, indexing into those coords.
+pub fn voxelize_dynamic_batch(
+    clouds: &[&[f32]],
+    num_features: usize,
+    cfg: &VoxelConfig,
+) -> Result<DynamicVoxels> {
+    number_batch(point_cells(clouds, num_features, cfg)?, cfg)
 }
 
 /// The valid points grouped by voxel: `order [N']` the indices of the points with a voxel,
