@@ -107,6 +107,7 @@ impl CellKernel {
 
     /// [`Self::cell`] for grids of at most 2^24 cells (`stride_f`), same result.
     #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // one axis indexes five arrays
     fn cell_small(&self, p: &[f32], stride_f: &[f32; 3]) -> i64 {
         let mut inside = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
         let mut lin = 0.0f32;
@@ -135,6 +136,7 @@ impl CellKernel {
 
     /// The cell of the point `p` (`p.len()` ≥ 3).
     #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // one axis indexes five arrays
     pub(crate) fn cell(&self, p: &[f32]) -> i64 {
         let mut inside = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
         let mut lin = 0i64;
