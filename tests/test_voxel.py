@@ -418,7 +418,7 @@ def _sweep(n, seed):
 
 
 def test_voxelize_dynamic_large_cloud_and_batch():
-    """Past the parallel-numbering threshold (65536 points): Rust = twin = padded coords."""
+    """A LiDAR-sized cloud (several parallel tasks in the cell pass): Rust = twin = padded."""
     kw = dict(voxel_size=(0.16, 0.16, 4.0), pc_range=(-70.4, -40.0, -3.0, 70.4, 40.0, 1.0))
     pts = _sweep(150_000, 3)
     pts[::97, 0] = np.nan

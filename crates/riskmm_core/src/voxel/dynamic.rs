@@ -12,12 +12,17 @@
 //! The voxeliser works in the `i64` output buffer itself: a parallel pass writes each point's
 //! linear cell index there (or −1) ([`point_cells`], the only pass that reads the points), then
 //! the numbering pass overwrites it in place with the voxel index ([`number_cloud`],
-//! [`number_batch`]). For one large cloud the numbering can be parallel too ([`number_parallel`]);
-//! a batch numbers its clouds in parallel, each by one sequential pass.
+//! [`number_batch`]); a batch numbers its clouds in parallel.
+//!
+//! The numbering of one cloud is one sequential pass (one table lookup a point, ~4 ns). A
+//! parallel numbering was built and measured (every point `fetch_min`s its index into a shared
+//! per-cell table, firsts are counted per chunk, prefix-summed and scattered: same result), and it
+//! was slower on the 2-core machine the benchmarks run on, 1.7x on a 100k-point sweep and 1.7x on
+//! a 1M-point cloud: it makes four random table accesses a point where the sequential pass makes
+//! one. A per-chunk numbering with a merge costs about the same as the sequential pass at two
+//! cores when, as here, voxels are ~15 % of the points (the merge walks every chunk's voxels).
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::Mutex;
 
 use rayon::prelude::*;
 
@@ -27,10 +32,6 @@ use crate::mem::{alloc_zeroed, size_mul, try_with_capacity};
 
 /// `point_voxel` of a point that is in no voxel (outside the grid or non-finite).
 pub const NO_VOXEL: i64 = -1;
-
-/// One cloud with at least this many points has its voxels numbered by the parallel pass; below
-/// it the sequential pass is faster (the parallel one makes five passes over the points).
-const PARALLEL_NUMBERING_MIN_POINTS: usize = 1 << 16;
 
 /// Result of [`voxelize_dynamic`] / [`voxelize_dynamic_batch`].
 #[derive(Debug, Clone, PartialEq)]
@@ -100,144 +101,6 @@ fn number_sequential(pv: &mut [i64], cfg: &VoxelConfig) -> Result<Vec<u64>> {
     Ok(cells)
 }
 
-/// The shared cell table of [`number_parallel`]: one `u32` per cell, `u32::MAX` between calls.
-static SHARED_TABLE: Mutex<Vec<AtomicU32>> = Mutex::new(Vec::new());
-/// High bit of a [`SHARED_TABLE`] entry: the entry holds a voxel index, not a point index.
-const VOXEL_FLAG: u32 = 1 << 31;
-const EMPTY: u32 = u32::MAX;
-
-/// Parallel numbering of one cloud (same result as [`number_sequential`]). `pv` holds cell
-/// indices in, voxel indices out. Returns `None` (nothing changed) when the shared table is busy
-/// (another thread is in here) or the cloud / grid do not fit its 31-bit entries; the caller then
-/// numbers sequentially.
-///
-/// With `first(c)` the smallest point index in cell `c`, voxels numbered by first appearance are
-/// the cells ranked by `first(c)`; so: (a) every point `fetch_min`s its index into its cell's
-/// entry; (b) point `i` is the first of its cell iff the entry equals `i`, and per chunk of points
-/// the firsts are counted; (c) a prefix sum over the chunks gives each chunk's first voxel index,
-/// and each first point stores its voxel index, flagged, in the entry (no other point's entry
-/// equals its own index any more, flagged or not, so (b)'s test is unaffected even mid-pass);
-/// (d) every point reads its voxel from the entry; (e) the touched entries are reset.
-fn number_parallel(pv: &mut [i64], cfg: &VoxelConfig) -> Option<Result<Vec<u64>>> {
-    let n = pv.len();
-    if !cfg.dense() || n >= VOXEL_FLAG as usize {
-        return None;
-    }
-    let mut guard = SHARED_TABLE.try_lock().ok()?;
-    let cells_n = cfg.num_cells() as usize;
-    if guard.len() < cells_n {
-        let extra = cells_n - guard.len();
-        if guard.try_reserve_exact(extra).is_err() {
-            return Some(Err(Error::OutOfMemory(format!(
-                "cannot allocate a cell table of {cells_n} entries"
-            ))));
-        }
-        guard.resize_with(cells_n, || AtomicU32::new(EMPTY));
-    }
-    let table = &guard[..cells_n];
-
-    // (a) first point per cell.
-    pv.par_iter()
-        .enumerate()
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|(i, &c)| {
-            if c >= 0 {
-                let e = &table[c as usize];
-                // Most points find a smaller index already there: a plain load avoids the
-                // read-modify-write.
-                if (i as u32) < e.load(Ordering::Relaxed) {
-                    e.fetch_min(i as u32, Ordering::Relaxed);
-                }
-            }
-        });
-    // (b) firsts per chunk.
-    let chunk = n
-        .div_ceil(rayon::current_num_threads() * 4)
-        .max(MIN_POINTS_PER_TASK);
-    let is_first =
-        |i: usize, c: i64| c >= 0 && table[c as usize].load(Ordering::Relaxed) == i as u32;
-    let counts: Vec<usize> = pv
-        .par_chunks(chunk)
-        .enumerate()
-        .map(|(k, part)| {
-            let base = k * chunk;
-            part.iter()
-                .enumerate()
-                .filter(|&(j, &c)| is_first(base + j, c))
-                .count()
-        })
-        .collect();
-    let mut starts = Vec::with_capacity(counts.len());
-    let mut m = 0usize;
-    for &c in &counts {
-        starts.push(m);
-        m += c;
-    }
-    let mut cells = match try_with_capacity::<u64>(m, "voxel cells") {
-        Ok(v) => v,
-        Err(e) => {
-            reset_points(pv, table);
-            return Some(Err(e));
-        }
-    };
-    // SAFETY of the spare-capacity writes below: every voxel index in 0..m is written exactly
-    // once (chunk k's firsts get starts[k] .. starts[k] + counts[k]).
-    let spare = RowPtrU64(cells.spare_capacity_mut().as_mut_ptr() as *mut u64);
-    // (c) voxel index of each first point, flagged, into its cell's entry; its cell into `cells`.
-    pv.par_chunks(chunk)
-        .zip(starts.par_iter())
-        .enumerate()
-        .for_each(|(k, (part, &start))| {
-            let base = k * chunk;
-            let mut v = start;
-            for (j, &c) in part.iter().enumerate() {
-                if is_first(base + j, c) {
-                    table[c as usize].store(v as u32 | VOXEL_FLAG, Ordering::Relaxed);
-                    // SAFETY: v < m = capacity, and no other task writes index v.
-                    unsafe { spare.get().add(v).write(c as u64) };
-                    v += 1;
-                }
-            }
-        });
-    // SAFETY: all m entries were initialised by pass (c).
-    unsafe { cells.set_len(m) };
-    // (d) every point's voxel.
-    pv.par_iter_mut()
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|d| {
-            if *d >= 0 {
-                *d = i64::from(table[*d as usize].load(Ordering::Relaxed) & !VOXEL_FLAG);
-            }
-        });
-    // (e) reset.
-    cells
-        .par_iter()
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|&c| table[c as usize].store(EMPTY, Ordering::Relaxed));
-    Some(Ok(cells))
-}
-
-/// Resets the table entries of the cells still named in `pv` (error path of [`number_parallel`]).
-fn reset_points(pv: &[i64], table: &[AtomicU32]) {
-    pv.par_iter().for_each(|&c| {
-        if c >= 0 {
-            table[c as usize].store(EMPTY, Ordering::Relaxed);
-        }
-    });
-}
-
-/// A raw pointer into spare capacity, shared by the tasks of [`number_parallel`] (each writes
-/// its own disjoint indices).
-#[derive(Clone, Copy)]
-struct RowPtrU64(*mut u64);
-unsafe impl Send for RowPtrU64 {}
-unsafe impl Sync for RowPtrU64 {}
-impl RowPtrU64 {
-    fn get(self) -> *mut u64 {
-        self.0
-    }
-}
-
 /// Each point's cell (or −1), for one cloud or several: the first of the voxeliser's two phases,
 /// and the only one that reads the points. The bindings run it before releasing the GIL, in place
 /// of the copy of the points other ops make (it writes 8 bytes a point, a copy would write 4·F,
@@ -293,11 +156,7 @@ pub fn number_cloud(pc: PointCells, cfg: &VoxelConfig) -> Result<DynamicVoxels> 
         ));
     }
     let mut pv = pc.cells;
-    let parallel = pv.len() >= PARALLEL_NUMBERING_MIN_POINTS && rayon::current_num_threads() > 1;
-    let cells = match parallel.then(|| number_parallel(&mut pv, cfg)).flatten() {
-        Some(r) => r?,
-        None => number_sequential(&mut pv, cfg)?,
-    };
+    let cells = number_sequential(&mut pv, cfg)?;
     let m = cells.len();
     let mut coords = try_with_capacity(size_mul(m, 3, "coords")?, "coords")?;
     coords.extend(cells.iter().flat_map(|&c| cfg.zyx_of(c)));
@@ -588,7 +447,6 @@ mod tests {
 
     #[test]
     fn matches_reference_small_and_large() {
-        // 3000 points: sequential numbering; 200k: the parallel one (when threads > 1).
         for (n, seed) in [(0usize, 1u64), (3000, 2), (200_000, 3)] {
             for f in [3usize, 4, 6] {
                 let pts = cloud(n, f, seed + f as u64);
@@ -599,24 +457,6 @@ mod tests {
                 assert_eq!(d.num_voxels, coords.len() / 3);
             }
         }
-    }
-
-    #[test]
-    fn parallel_numbering_equals_sequential() {
-        let c = cfg();
-        let pts = cloud(150_000, 4, 9);
-        let mut a = vec![0i64; 150_000];
-        write_cells(&pts, 4, &c, &mut a);
-        let mut b = a.clone();
-        // Other tests may hold the shared table for a moment: retry until it is free.
-        let ca = loop {
-            if let Some(r) = number_parallel(&mut a, &c) {
-                break r.unwrap();
-            }
-            std::thread::yield_now();
-        };
-        let cb = number_sequential(&mut b, &c).unwrap();
-        assert_eq!((ca, a), (cb, b));
     }
 
     #[test]
