@@ -10,8 +10,8 @@ point's voxel, no padding; the model's input path) against spconv 2.x's CPU ``Po
 equals riskmm's), riskmm's padded ``voxelize`` (the path the sample builder used so far), a
 vectorised numpy implementation and the torch twins. Outputs are checked identical before timing.
 
-Timing is round-robin: every repeat runs each implementation once, in turn, and the medians are
-compared, so load from other processes on a shared machine hits all of them alike.
+Timing takes turns in blocks of calls (``round_robin``), so slow changes of the load of a shared
+machine hit all implementations alike; the medians are compared.
 
 Run: ``PYTHONPATH=python python benches/voxelize.py`` (after ``PROFILE=release
 tools/dev_build.sh``); ``--no-write`` prints only.
@@ -20,6 +20,7 @@ tools/dev_build.sh``); ``--no-write`` prints only.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -35,7 +36,15 @@ PC_RANGE = (-70.4, -40.0, -3.0, 70.4, 40.0, 1.0)
 MAX_POINTS, MAX_VOXELS = 32, 32000
 GOAL_NOTE = (
     "Goal (issue 8): dynamic voxelisation >= 5x spconv's PointToVoxel on the one-cloud and the "
-    "20-cloud case."
+    "20-cloud case. Notes on reading the numbers: spconv's CPU op fills its padded buffers with "
+    "torch ops, which with torch's default thread count run on OpenMP threads that a loaded "
+    "machine slows several times over, so the goal is checked against its fastest row (torch "
+    "limited to 1 thread). riskmm's batch is bound by memory traffic (it reads every point once, "
+    "16 bytes, and writes an int64 point_voxel, 8 bytes, plus the first-touch page faults of "
+    "that output) and uses the pool's threads, which other jobs on a shared machine take from "
+    "it (wall above CPU time below means it waited for a core). A parallel numbering of one "
+    "cloud was built and dropped: 1.7x slower than the sequential pass at 2 cores "
+    "(crates/riskmm_core/src/voxel/dynamic.rs)."
 )
 
 
@@ -111,21 +120,45 @@ def check_equal(a, b, what):
             raise AssertionError(f"{what}: outputs differ")
 
 
-def round_robin(fns: dict, repeat: int, warmup: int = 2) -> dict:
-    """Median wall time (s) of each ``fns[label]()``, the implementations run in turn."""
+def one_torch_thread(fn):
+    """``fn`` run with torch limited to one thread (spconv's CPU op fills its buffers with torch
+    ops; on a loaded machine their OpenMP threads cost more than they save)."""
+
+    def run():
+        n = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return fn()
+        finally:
+            torch.set_num_threads(n)
+
+    return run
+
+
+def round_robin(fns: dict, repeat: int, block: int = 5) -> tuple[dict, dict]:
+    """Median wall time and median process CPU time (s, all threads) of each ``fns[label]()``.
+
+    The implementations take turns in blocks: one untimed call, then ``block`` timed calls,
+    then the next implementation, until each has ``repeat`` timed calls. Turns spread slow
+    changes of the machine's load over all of them; blocks keep one implementation's after-effects
+    (torch's and OpenMP's worker threads spin for a while after an op returns) out of the next
+    one's timings, which a call-by-call alternation does not.
+    """
     import statistics
     import time
 
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    times: dict = {k: [] for k in fns}
-    for _ in range(repeat):
+    wall: dict = {k: [] for k in fns}
+    cpu: dict = {k: [] for k in fns}
+    while any(len(v) < repeat for v in wall.values()):
         for label, fn in fns.items():
-            t0 = time.perf_counter()
             fn()
-            times[label].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
+            for _ in range(min(block, repeat - len(wall[label]))):
+                c0, t0 = time.process_time(), time.perf_counter()
+                fn()
+                wall[label].append(time.perf_counter() - t0)
+                cpu[label].append(time.process_time() - c0)
+    med = lambda d: {k: statistics.median(v) for k, v in d.items()}  # noqa: E731
+    return med(wall), med(cpu)
 
 
 def main() -> None:
@@ -181,14 +214,21 @@ def main() -> None:
             lambda: ops.voxelize_batch(clouds_t, **kw),
         ),
     }
+    spconv_rows = []
     if gen is not None:
-        impl["spconv 2.x PointToVoxel (CPU, padded)"] = (
-            lambda: gen(one_t),
-            lambda: [gen(c) for c in clouds_t],
+        spconv_rows = [
+            "spconv 2.x PointToVoxel (CPU, padded)",
+            "spconv 2.x PointToVoxel (CPU, padded), torch 1 thread",
+            "spconv 2.x PointToVoxel.generate_voxel_with_id (CPU), torch 1 thread",
+        ]
+        impl[spconv_rows[0]] = (lambda: gen(one_t), lambda: [gen(c) for c in clouds_t])
+        impl[spconv_rows[1]] = (
+            one_torch_thread(lambda: gen(one_t)),
+            one_torch_thread(lambda: [gen(c) for c in clouds_t]),
         )
-        impl["spconv 2.x PointToVoxel.generate_voxel_with_id (CPU)"] = (
-            lambda: gen.generate_voxel_with_id(one_t),
-            lambda: [gen.generate_voxel_with_id(c) for c in clouds_t],
+        impl[spconv_rows[2]] = (
+            one_torch_thread(lambda: gen.generate_voxel_with_id(one_t)),
+            one_torch_thread(lambda: [gen.generate_voxel_with_id(c) for c in clouds_t]),
         )
     impl["numpy (vectorised, padded, same semantics)"] = (
         lambda: numpy_voxelize(one, *kw.values()),
@@ -198,8 +238,10 @@ def main() -> None:
         lambda: ops.voxelize_dynamic_torch(one_t, **grid),
         lambda: [ops.voxelize_dynamic_torch(c, **grid) for c in clouds_t],
     )
-    t1 = round_robin({k: f for k, (f, _) in impl.items()}, args.repeat)
-    t20 = round_robin({k: f for k, (_, f) in impl.items()}, max(5, args.repeat // 3))
+    load0 = os.getloadavg()[0]
+    t1, c1 = round_robin({k: f for k, (f, _) in impl.items()}, args.repeat)
+    t20, c20 = round_robin({k: f for k, (_, f) in impl.items()}, max(5, args.repeat // 3), 2)
+    load1 = os.getloadavg()[0]
 
     ref = next(iter(impl))
     n20 = sum(len(c) for c in clouds)
@@ -214,28 +256,40 @@ def main() -> None:
         "loop. The dynamic path returns coords [M, 3|4] and point_voxel [N]; spconv's "
         "`generate_voxel_with_id` returns the same map (checked equal) plus the padded voxels. "
         f"Outputs checked identical before timing. Medians of {args.repeat} (one cloud) / "
-        f"{max(5, args.repeat // 3)} (batch) round-robin runs.",
+        f"{max(5, args.repeat // 3)} (batch) runs, taking turns in blocks; load average "
+        f"{load0:.1f} before, {load1:.1f} after.",
         "",
-        "| implementation | one cloud (ms) | × | 20 clouds (ms) | × |",
-        "|---|---:|---:|---:|---:|",
+        "| implementation | one cloud: wall ms | × | CPU ms | × | 20 clouds: wall ms | × "
+        "| CPU ms | × |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for label in impl:
-        a, b = t1[label], t20[label]
-        lines.append(
-            f"| {label} | {a * 1e3:.2f} | {a / t1[ref]:.1f}x | {b * 1e3:.2f} | "
-            f"{b / t20[ref]:.1f}x |"
-        )
+        cells = []
+        for w, c in ((t1, c1), (t20, c20)):
+            cells += [
+                f"{w[label] * 1e3:.2f}",
+                f"{w[label] / w[ref]:.1f}x",
+                f"{c[label] * 1e3:.2f}",
+                f"{c[label] / c[ref]:.1f}x",
+            ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "× = time / riskmm `voxelize_dynamic` time (how many times faster the dynamic path is).",
+        "× = time / riskmm `voxelize_dynamic` time (how many times faster the dynamic path is). "
+        "Wall = latency of the call; CPU = process CPU time over all threads (riskmm uses the "
+        "pool's threads, spconv one), which other jobs on a shared machine disturb less.",
         "",
         GOAL_NOTE,
     ]
-    if gen is not None:
-        sp = "spconv 2.x PointToVoxel (CPU, padded)"
+    if spconv_rows:
+        # Against spconv at its fastest here: with torch's default thread count its buffer fills
+        # run on OpenMP threads, which a loaded 2-core machine slows several times over.
+        b1 = min(spconv_rows, key=t1.get)
+        b20 = min(spconv_rows, key=t20.get)
         lines.append(
-            f"This run: {t1[sp] / t1[ref]:.1f}x (one cloud) and {t20[sp] / t20[ref]:.1f}x "
-            "(20 clouds) against spconv's plain call."
+            f"This run, against spconv's fastest row: {t1[b1] / t1[ref]:.1f}x on one cloud "
+            f"({b1}) and {t20[b20] / t20[ref]:.1f}x on 20 clouds ({b20}), wall; CPU time "
+            f"{c1[b1] / c1[ref]:.1f}x and {c20[b20] / c20[ref]:.1f}x."
         )
     text = "\n".join(lines)
     print(text)

@@ -1,6 +1,7 @@
 //! `cargo bench --bench voxelize`: the Rust voxeliser alone (the Python comparison against spconv
 //! is `benches/voxelize.py`).
 use criterion::{criterion_group, criterion_main, Criterion};
+use riskmm_core::voxel::dynamic::{voxelize_dynamic, voxelize_dynamic_batch};
 use riskmm_core::voxel::{voxelize, voxelize_batch, VoxelConfig};
 
 fn cloud(n: usize, seed: u64) -> Vec<f32> {
@@ -36,6 +37,13 @@ fn bench(c: &mut Criterion) {
     let refs: Vec<&[f32]> = clouds.iter().map(|c| c.as_slice()).collect();
     c.bench_function("voxelize_batch 20 x 30k points", |b| {
         b.iter(|| voxelize_batch(&refs, 4, &cfg).unwrap())
+    });
+    let dynamic = VoxelConfig::dynamic(cfg.voxel_size, cfg.pc_range).unwrap();
+    c.bench_function("voxelize_dynamic 100k points", |b| {
+        b.iter(|| voxelize_dynamic(&one, 4, &dynamic).unwrap())
+    });
+    c.bench_function("voxelize_dynamic_batch 20 x 30k points", |b| {
+        b.iter(|| voxelize_dynamic_batch(&refs, 4, &dynamic).unwrap())
     });
 }
 
