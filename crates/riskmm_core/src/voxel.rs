@@ -262,6 +262,13 @@ impl VoxelConfig {
     /// `(z, y, x)` of a linear cell index.
     #[inline(always)]
     pub(crate) fn zyx_of(&self, lin: u64) -> [i32; 3] {
+        if self.num_cells() <= u64::from(u32::MAX) {
+            // 32-bit divisions are several times cheaper than 64-bit ones on x86-64, and the
+            // dense grids (the common case) all fit.
+            let (lin, gx, gy) = (lin as u32, self.grid[0] as u32, self.grid[1] as u32);
+            let (yz, x) = (lin / gx, lin % gx);
+            return [(yz / gy) as i32, (yz % gy) as i32, x as i32];
+        }
         let x = lin % self.grid[0];
         let yz = lin / self.grid[0];
         let y = yz % self.grid[1];

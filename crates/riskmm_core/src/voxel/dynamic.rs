@@ -204,13 +204,24 @@ pub fn number_batch(pc: PointCells, cfg: &VoxelConfig) -> Result<DynamicVoxels> 
                     }
                 });
         });
-    let mut coords = try_with_capacity(size_mul(m, 4, "coords")?, "coords")?;
-    for (b, c) in voxel_cells.iter().enumerate() {
-        for &cell in c {
-            coords.push(b as i32);
-            coords.extend_from_slice(&cfg.zyx_of(cell));
-        }
+    // Coords, cloud by cloud in parallel, each into its own rows.
+    let mut coords: Vec<i32> = alloc_zeroed(size_mul(m, 4, "coords")?, "coords")?;
+    let mut rows: Vec<&mut [i32]> = try_with_capacity(voxel_cells.len(), "clouds")?;
+    let mut rest: &mut [i32] = &mut coords;
+    for c in &voxel_cells {
+        let (head, tail) = rest.split_at_mut(4 * c.len());
+        rows.push(head);
+        rest = tail;
     }
+    rows.into_par_iter()
+        .zip(voxel_cells.par_iter())
+        .enumerate()
+        .for_each(|(b, (out, c))| {
+            for (row, &cell) in out.chunks_exact_mut(4).zip(c) {
+                let [z, y, x] = cfg.zyx_of(cell);
+                row.copy_from_slice(&[b as i32, z, y, x]);
+            }
+        });
     Ok(DynamicVoxels {
         coords,
         point_voxel: cells,
