@@ -241,6 +241,31 @@ fn dynamic_to_py(
     ))
 }
 
+/// Phase 1 of the dynamic voxeliser (`dynvox::point_cells`) on the arrays themselves, with the
+/// GIL held: it is the only pass that reads the points, so it takes the place of the copy the
+/// other ops make before releasing the GIL (and writes 8 bytes a point instead of 4·F).
+/// Non-contiguous arrays are copied first.
+fn dynamic_cells(
+    py: Python<'_>,
+    clouds: &[PyReadonlyArray2<'_, f32>],
+    f: usize,
+    cfg: &VoxelConfig,
+) -> PyResult<dynvox::PointCells> {
+    let copies: Vec<Option<Vec<f32>>> = clouds
+        .iter()
+        .map(|c| c.as_slice().is_err().then(|| owned(c)))
+        .collect();
+    let slices: Vec<&[f32]> = clouds
+        .iter()
+        .zip(&copies)
+        .map(|(c, copy)| match copy {
+            Some(v) => v.as_slice(),
+            None => c.as_slice().unwrap_or(&[]),
+        })
+        .collect();
+    Ok(pool(py)?.install(|| dynvox::point_cells(&slices, f, cfg))?)
+}
+
 /// voxelize_dynamic(points [N, F] f32, voxel_size, pc_range)
 ///   -> (coords [M, 3] i32 (z, y, x), point_voxel [N] i64)
 #[pyfunction]
@@ -252,8 +277,8 @@ fn voxelize_dynamic<'py>(
 ) -> PyResult<DynamicArrays<'py>> {
     let cfg = VoxelConfig::dynamic(voxel_size, pc_range)?;
     let f = points.shape()[1];
-    let pts = owned(&points);
-    let v = detached(py, || dynvox::voxelize_dynamic(&pts, f, &cfg))?;
+    let pc = dynamic_cells(py, std::slice::from_ref(&points), f, &cfg)?;
+    let v = detached(py, || dynvox::number_cloud(pc, &cfg))?;
     dynamic_to_py(py, v, 3)
 }
 
@@ -278,11 +303,8 @@ fn voxelize_dynamic_batch<'py>(
         )
         .into());
     }
-    let owned: Vec<Vec<f32>> = clouds.iter().map(owned).collect();
-    let v = detached(py, || {
-        let refs: Vec<&[f32]> = owned.iter().map(|c| c.as_slice()).collect();
-        dynvox::voxelize_dynamic_batch(&refs, f, &cfg)
-    })?;
+    let pc = dynamic_cells(py, &clouds, f, &cfg)?;
+    let v = detached(py, || dynvox::number_batch(pc, &cfg))?;
     dynamic_to_py(py, v, 4)
 }
 
@@ -538,6 +560,7 @@ type MpcGrads<'py, T> = (
     Bound<'py, PyArray3<T>>,
     Bound<'py, PyArray2<T>>,
     Bound<'py, PyArray1<T>>,
+    Bound<'py, PyArray1<u8>>,
 );
 
 fn mpc_dims<T: numpy::Element>(
@@ -681,17 +704,19 @@ fn mpc_backward_impl<'py, T: crate::mpc::Real + numpy::Element>(
     factor: PyReadonlyArrayDyn<'py, f64>,
     active: PyReadonlyArrayDyn<'py, u8>,
     cond: PyReadonlyArrayDyn<'py, f64>,
+    status: PyReadonlyArrayDyn<'py, u8>,
     grad_x: PyReadonlyArrayDyn<'py, T>,
     grad_u: PyReadonlyArrayDyn<'py, T>,
 ) -> PyResult<MpcGrads<'py, T>> {
     let inp = mpc_inputs(&x0, &q, &r, &g, &h, &v_ref, &wheelbase)?;
-    let (xs, us, ls, fs, acts, cs) = (
+    let (xs, us, ls, fs, acts, cs, sts) = (
         owned(&x),
         owned(&u),
         owned(&lam),
         owned(&factor),
         owned(&active),
         owned(&cond),
+        owned(&status),
     );
     let (gx, gu) = (owned(&grad_x), owned(&grad_u));
     let gr = detached(py, || {
@@ -702,6 +727,7 @@ fn mpc_backward_impl<'py, T: crate::mpc::Real + numpy::Element>(
             factor: &fs,
             active: &acts,
             cond: &cs,
+            status: &sts,
         };
         crate::mpc::backward(&inp.problem(dt), &view, &gx, &gu)
     })?;
@@ -726,6 +752,7 @@ fn mpc_backward_impl<'py, T: crate::mpc::Real + numpy::Element>(
             .map_err(|e| shape_err("v_ref", e))?
             .into_pyarray(py),
         Array1::from_vec(gr.wheelbase).into_pyarray(py),
+        Array1::from_vec(gr.adjoint_failed).into_pyarray(py),
     ))
 }
 
@@ -758,7 +785,8 @@ macro_rules! mpc_bindings {
         }
 
         /// mpc_backward_*(x0, Q, R, g, h, v_ref, wheelbase, dt, X, U, lam, factor, active, cond,
-        /// grad_X, grad_U) -> (dx0, dQ, dR, dg, dh, dv_ref, dwheelbase)
+        /// status, grad_X, grad_U) -> (dx0, dQ, dR, dg, dh, dv_ref, dwheelbase, adjoint_failed);
+        /// problems whose status is not OK, or whose adjoint fails, get zero gradients
         #[pyfunction]
         #[allow(clippy::too_many_arguments)]
         fn $backward<'py>(
@@ -777,12 +805,13 @@ macro_rules! mpc_bindings {
             factor: PyReadonlyArrayDyn<'py, f64>,
             active: PyReadonlyArrayDyn<'py, u8>,
             cond: PyReadonlyArrayDyn<'py, f64>,
+            status: PyReadonlyArrayDyn<'py, u8>,
             grad_x: PyReadonlyArrayDyn<'py, $t>,
             grad_u: PyReadonlyArrayDyn<'py, $t>,
         ) -> PyResult<MpcGrads<'py, $t>> {
             mpc_backward_impl(
-                py, x0, q, r, g, h, v_ref, wheelbase, dt, x, u, lam, factor, active, cond, grad_x,
-                grad_u,
+                py, x0, q, r, g, h, v_ref, wheelbase, dt, x, u, lam, factor, active, cond, status,
+                grad_x, grad_u,
             )
         }
     };

@@ -29,6 +29,7 @@ use std::collections::HashMap;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::mem::{alloc_zeroed, size_mul, try_with_capacity};
 
 /// Sentinel for "this point is dropped" in the per-point index buffer.
 pub(crate) const DROPPED: u64 = u64::MAX;
@@ -53,6 +54,143 @@ pub struct VoxelConfig {
     /// Voxels kept per cloud.
     pub max_voxels: usize,
     grid: [u64; 3],
+    kernel: CellKernel,
+}
+
+/// The cell of a point, computed without branches: linear index `(z·gy + y)·gx + x`, or −1
+/// for a dropped point (outside the grid, or a non-finite feature: NaN fails the range tests,
+/// ±inf lands outside).
+///
+/// Per axis `q = (p − min) / size` in f32, as spconv; `floor(q) >= 0` iff `q >= 0`, `floor(q) < g`
+/// iff `q < g` (g an integer), and for `q >= 0` truncation is floor: spconv's cells without calling
+/// `floorf` (a libm call on baseline x86-64). All three axes are computed and the result selected
+/// at the end, so clouds where many points fall outside the grid cost no mispredictions; `q` is
+/// clamped into `[0, g − 1]` before the integer conversion, so the index of a dropped point is
+/// garbage but never overflows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct CellKernel {
+    lo: [f32; 3],
+    size: [f32; 3],
+    /// `g` as f32.
+    g: [f32; 3],
+    /// The largest f32 ≤ `g − 1`.
+    g_last: [f32; 3],
+    /// `[1, gx, gx·gy]`.
+    stride: [i64; 3],
+    /// `[1, gx, gx·gy]` as f32, used when the grid has at most 2^24 cells (then every cell
+    /// index is exact in f32, and the index is a float dot product instead of 64-bit integer
+    /// multiplies, which baseline x86-64 vectorises badly).
+    stride_f: Option<[f32; 3]>,
+}
+
+impl CellKernel {
+    fn new(voxel_size: [f32; 3], pc_range: [f32; 6], grid: [u64; 3]) -> Self {
+        let last = |g: u64| {
+            let m = (g - 1) as f32;
+            // (g − 1) as f32 may round up (g > 2^24): step down to stay inside the grid.
+            if m as u64 > g - 1 {
+                f32::from_bits(m.to_bits() - 1)
+            } else {
+                m
+            }
+        };
+        CellKernel {
+            lo: [pc_range[0], pc_range[1], pc_range[2]],
+            size: voxel_size,
+            g: grid.map(|g| g as f32),
+            g_last: grid.map(last),
+            stride: [1, grid[0] as i64, (grid[0] * grid[1]) as i64],
+            stride_f: (grid[0] * grid[1] * grid[2] <= 1 << 24)
+                .then(|| [1.0, grid[0] as f32, (grid[0] * grid[1]) as f32]),
+        }
+    }
+
+    /// [`Self::cell`] for grids of at most 2^24 cells (`stride_f`), same result.
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // one axis indexes five arrays
+    fn cell_small(&self, p: &[f32], stride_f: &[f32; 3]) -> i64 {
+        let mut inside = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
+        let mut lin = 0.0f32;
+        for a in 0..3 {
+            let q = (p[a] - self.lo[a]) / self.size[a];
+            inside &= (q >= 0.0) & (q < self.g[a]);
+            let qc = if q > 0.0 { q } else { 0.0 };
+            let qc = if qc < self.g_last[a] {
+                qc
+            } else {
+                self.g_last[a]
+            };
+            // SAFETY: qc is finite and in [0, g − 1] ⊂ [0, 2^24], representable as i32.
+            let c = unsafe { qc.to_int_unchecked::<i32>() } as f32;
+            // Integers below 2^24: exact.
+            lin += c * stride_f[a];
+        }
+        // SAFETY: lin is an integer in [0, 2^24).
+        let lin = unsafe { lin.to_int_unchecked::<i32>() };
+        if inside {
+            i64::from(lin)
+        } else {
+            -1
+        }
+    }
+
+    /// The cell of the point `p` (`p.len()` ≥ 3).
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // one axis indexes five arrays
+    pub(crate) fn cell(&self, p: &[f32]) -> i64 {
+        let mut inside = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
+        let mut lin = 0i64;
+        for a in 0..3 {
+            let q = (p[a] - self.lo[a]) / self.size[a];
+            inside &= (q >= 0.0) & (q < self.g[a]);
+            // max / min written as selects (maxss / minss); NaN goes to 0.
+            let qc = if q > 0.0 { q } else { 0.0 };
+            let qc = if qc < self.g_last[a] {
+                qc
+            } else {
+                self.g_last[a]
+            };
+            // SAFETY: qc is finite and in [0, g − 1] ⊂ [0, 1e9], so it is representable as i32.
+            let c = unsafe { qc.to_int_unchecked::<i32>() };
+            lin += i64::from(c) * self.stride[a];
+        }
+        if inside {
+            lin
+        } else {
+            -1
+        }
+    }
+
+    /// Cells of the rows of `points` (`[N, f]` row-major) into `out` (`[N]`), serially.
+    pub(crate) fn fill(&self, points: &[f32], f: usize, out: &mut [i64]) {
+        // With F known at compile time the row has a fixed length: no bounds checks, and the
+        // finiteness test of the extra features is unrolled.
+        match f {
+            3 => self.fill_fixed::<3>(points, out),
+            4 => self.fill_fixed::<4>(points, out),
+            5 => self.fill_fixed::<5>(points, out),
+            _ => {
+                for (d, p) in out.iter_mut().zip(points.chunks_exact(f)) {
+                    *d = self.cell(p);
+                }
+            }
+        }
+    }
+
+    fn fill_fixed<const F: usize>(&self, points: &[f32], out: &mut [i64]) {
+        match &self.stride_f {
+            Some(sf) => {
+                for (d, p) in out.iter_mut().zip(points.chunks_exact(F)) {
+                    *d = self.cell_small(p, sf);
+                }
+            }
+            None => {
+                for (d, p) in out.iter_mut().zip(points.chunks_exact(F)) {
+                    *d = self.cell(p);
+                }
+            }
+        }
+    }
 }
 
 impl VoxelConfig {
@@ -76,18 +214,21 @@ impl VoxelConfig {
             max_points,
             max_voxels,
             grid,
+            kernel: CellKernel::new(voxel_size, pc_range, grid),
         })
     }
 
     /// The grid alone, without caps (every in-grid point is kept, any number of voxels): the
     /// configuration of the dynamic voxeliser and of the point-feature ops.
     pub fn dynamic(voxel_size: [f32; 3], pc_range: [f32; 6]) -> Result<Self> {
+        let grid = grid_of(voxel_size, pc_range)?;
         Ok(Self {
             voxel_size,
             pc_range,
             max_points: usize::MAX,
             max_voxels: usize::MAX,
-            grid: grid_of(voxel_size, pc_range)?,
+            grid,
+            kernel: CellKernel::new(voxel_size, pc_range, grid),
         })
     }
 
@@ -107,36 +248,27 @@ impl VoxelConfig {
     }
 
     /// Linear cell index `(z·gy + y)·gx + x` of one point as `i64`, or −1 for a dropped point
-    /// (outside the grid, or a non-finite feature: NaN fails the range tests, ±inf lands
-    /// outside). No branches: all three axes are computed and the result selected at the end,
-    /// so clouds where many points fall outside the grid cost no mispredictions.
+    /// (see [`CellKernel`]).
     #[inline(always)]
     pub(crate) fn cell_index(&self, p: &[f32]) -> i64 {
-        let finite = p[3..].iter().fold(true, |ok, v| ok & v.is_finite());
-        let mut inside = finite;
-        let mut c = [0i64; 3];
-        for (axis, ca) in c.iter_mut().enumerate() {
-            let q = (p[axis] - self.pc_range[axis]) / self.voxel_size[axis];
-            let g = self.grid[axis] as i64;
-            // floor(q) >= 0 iff q >= 0, floor(q) < g iff q < g (g an integer), and for q >= 0
-            // truncation is floor: spconv's cells without calling floorf (a libm call on
-            // baseline x86-64). NaN fails both tests.
-            inside &= (q >= 0.0) & (q < g as f32);
-            // Saturating cast, clamped into the grid so the index below never overflows; the
-            // value only matters when `inside`.
-            *ca = (q as i64).clamp(0, g - 1);
-        }
-        let lin = (c[2] * self.grid[1] as i64 + c[1]) * self.grid[0] as i64 + c[0];
-        if inside {
-            lin
-        } else {
-            -1
-        }
+        self.kernel.cell(p)
+    }
+
+    /// The per-point cell computation, with the grid's constants laid out for it.
+    pub(crate) fn kernel(&self) -> &CellKernel {
+        &self.kernel
     }
 
     /// `(z, y, x)` of a linear cell index.
     #[inline(always)]
     pub(crate) fn zyx_of(&self, lin: u64) -> [i32; 3] {
+        if self.num_cells() <= u64::from(u32::MAX) {
+            // 32-bit divisions are several times cheaper than 64-bit ones on x86-64, and the
+            // dense grids (the common case) all fit.
+            let (lin, gx, gy) = (lin as u32, self.grid[0] as u32, self.grid[1] as u32);
+            let (yz, x) = (lin / gx, lin % gx);
+            return [(yz / gy) as i32, (yz % gy) as i32, x as i32];
+        }
         let x = lin % self.grid[0];
         let yz = lin / self.grid[0];
         let y = yz % self.grid[1];
@@ -240,28 +372,6 @@ pub(crate) fn with_dense_table<R>(cells: usize, f: impl FnOnce(&mut [i32]) -> R)
             table.resize(cells, -1);
         }
         Ok(f(&mut table[..cells]))
-    })
-}
-
-/// An empty `Vec` with room for `n` values, or `OutOfMemory` (capacity overflow included)
-/// instead of an abort.
-pub(crate) fn try_with_capacity<T>(n: usize, what: &str) -> Result<Vec<T>> {
-    let mut v = Vec::new();
-    v.try_reserve_exact(n).map_err(|_| {
-        Error::OutOfMemory(format!(
-            "cannot allocate {n} values of {} bytes for {what}",
-            std::mem::size_of::<T>()
-        ))
-    })?;
-    Ok(v)
-}
-
-/// `a · b` or `OutOfMemory` naming what the product sizes (an output that large cannot exist).
-pub(crate) fn size_mul(a: usize, b: usize, what: &str) -> Result<usize> {
-    a.checked_mul(b).ok_or_else(|| {
-        Error::OutOfMemory(format!(
-            "{what}: {a} × {b} elements overflow the address space"
-        ))
     })
 }
 
@@ -427,67 +537,6 @@ fn scatter(points: &[f32], num_features: usize, dest: &[u64], out: &mut [f32]) {
                 std::ptr::copy_nonoverlapping(p.as_ptr(), ptr.get().add(start), num_features);
             }
         });
-}
-
-/// Asks Linux to back a large, not yet touched buffer with transparent huge pages. The outputs are
-/// tens to hundreds of MB written once; with 4 KiB pages the page faults dominate the whole op
-/// (measured: ~3/4 of a 20-cloud batch), with 2 MiB pages they are ~500× fewer. Advisory only:
-/// if THP is off or the call fails, nothing changes.
-#[cfg(target_os = "linux")]
-fn advise_huge_pages(ptr: *mut u8, len: usize) {
-    const HUGE: usize = 2 << 20;
-    if len < 2 * HUGE {
-        return;
-    }
-    let start = (ptr as usize).div_ceil(HUGE) * HUGE;
-    let end = (ptr as usize + len) / HUGE * HUGE;
-    if end > start {
-        // SAFETY: [start, end) lies inside the allocation just made; madvise(MADV_HUGEPAGE)
-        // changes no contents and no mapping, only how future faults are served.
-        unsafe {
-            libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
-        }
-    }
-}
-
-#[cfg(not(target_os = "linux"))]
-fn advise_huge_pages(_ptr: *mut u8, _len: usize) {}
-
-/// Element types whose all-zero bit pattern is the value 0 (so a zeroed allocation is a valid,
-/// zero-filled buffer of them).
-pub(crate) trait ZeroBits: Copy {}
-impl ZeroBits for f32 {}
-impl ZeroBits for i32 {}
-impl ZeroBits for i64 {}
-
-/// A zeroed `Vec<T>` of length `n`, or `OutOfMemory` instead of an abort.
-///
-/// Uses the allocator's zeroed allocation (calloc): large buffers come as lazily zeroed pages,
-/// so the zeroing happens on first touch inside the parallel pass that fills them instead of in
-/// one serial pass over the whole output.
-pub(crate) fn alloc_zeroed<T: ZeroBits>(n: usize, what: &str) -> Result<Vec<T>> {
-    if n == 0 || std::mem::size_of::<T>() == 0 {
-        return Ok(Vec::new());
-    }
-    let oom = || {
-        Error::OutOfMemory(format!(
-            "cannot allocate {n} values of {} bytes for {what}",
-            std::mem::size_of::<T>()
-        ))
-    };
-    let layout = std::alloc::Layout::array::<T>(n).map_err(|_| oom())?;
-    // SAFETY: `layout` has non-zero size. A non-null result is a zeroed allocation of exactly
-    // `n` T (all-zero bits are 0 for every `ZeroBits` type) with the global allocator's layout
-    // for `Vec<T>`, so `from_raw_parts(ptr, n, n)` is valid and the Vec frees it with the same
-    // layout.
-    unsafe {
-        let ptr = std::alloc::alloc_zeroed(layout) as *mut T;
-        if ptr.is_null() {
-            return Err(oom());
-        }
-        advise_huge_pages(ptr as *mut u8, layout.size());
-        Ok(Vec::from_raw_parts(ptr, n, n))
-    }
 }
 
 /// Voxelises one cloud of `points.len() / num_features` points, row-major `[N, F]`.
@@ -848,6 +897,30 @@ mod tests {
         assert!(fine.num_cells() > DENSE_TABLE_MAX_CELLS);
         let pts = cloud(2000, 4, 5);
         assert_eq!(voxelize(&pts, 4, &fine).unwrap(), reference(&pts, 4, &fine));
+    }
+
+    #[test]
+    fn impossible_sizes_are_errors_not_panics() {
+        let pts = cloud(100, 4, 1);
+        for mp in [usize::MAX, 1 << 62, 1 << 40] {
+            let c = cfg(mp, 10);
+            assert!(matches!(voxelize(&pts, 4, &c), Err(Error::OutOfMemory(_))));
+            assert!(matches!(
+                voxelize_batch(&[&pts, &pts], 4, &c),
+                Err(Error::OutOfMemory(_))
+            ));
+        }
+        // 1e9 cells per axis is allowed, 1e27 in all is not.
+        assert!(matches!(
+            VoxelConfig::new([1e-3; 3], [0.0, 0.0, 0.0, 1e6, 1e6, 1e6], 1, 1),
+            Err(Error::InvalidArgument {
+                arg: "voxel_size",
+                ..
+            })
+        ));
+        // voxels [1, P = 0, 4] (numpy allows it) must not reach a zero-length chunk.
+        let f = pillar_point_features(&[], &[0], &[0, 0, 0], 3, 0, 4, &cfg(1, 1)).unwrap();
+        assert!(f.is_empty());
     }
 
     #[test]

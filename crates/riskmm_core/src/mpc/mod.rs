@@ -37,6 +37,12 @@
 //!   final active set (the same adjoint, with the active constraints as homogeneous equalities).
 //!   The backward pass reuses the stored factors: the Riccati one, and for the problems that went
 //!   through the active set, the condensed Hessian's Cholesky factor.
+//! * Training safety: a problem that was not solved (iteration cap, infeasible, Hessian not PD)
+//!   returns finite outputs (its last iterate, marked by its status) and an exactly zero gradient
+//!   when its status is passed to [`backward`]; so is a solved problem whose adjoint fails. Its
+//!   point is not an optimum, so it has no implicit gradient, and a NaN one would reach every
+//!   shared weight of the network through the optimiser step. Every other problem's gradient is
+//!   unchanged (problems are independent).
 //!
 //! Sign convention of the multipliers: Lagrangian `f + Σ λ_{k+1}ᵀ(A_k X_k + B_k U_k − X_{k+1}) +
 //! λ_0ᵀ(x0 − X_0) + Σ μᵢ (nᵢᵀ z − bᵢ)`, so `λ_0 = ∂f*/∂x0` and `μ ≤ 0` for active bounds.
@@ -48,6 +54,7 @@ use nalgebra::{Matrix2, Matrix2x4, Vector4};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::mem::{shape_len, size_mul, try_filled};
 use qp::{kind, num_constraints, Condensed, Cons, Kind};
 use stage::{inv_pd2, load_factor, riccati_step, store_factor, sym2, sym4, vec2, vec4, Dyn};
 
@@ -55,6 +62,11 @@ pub use stage::FACTOR_LEN;
 
 /// The ridge `ε` added to every stage control Hessian (see the module docs).
 pub const RIDGE: f64 = 1e-12;
+/// Longest horizon accepted. Far beyond any planner (the bounded solve is O(T²) memory and
+/// O(T³) time per problem); it keeps every per-problem size product (6T − 2 bound slots, the
+/// (2T)² condensed factor) far from overflow, also for an empty batch whose T is unconstrained
+/// by any data.
+pub const MAX_HORIZON: usize = 1 << 20;
 /// Default cap on the active-set steps per problem.
 pub const DEFAULT_MAX_ITER: usize = 100;
 
@@ -66,7 +78,8 @@ pub const STATUS_MAX_ITER: u8 = 1;
 /// returned point is the last iterate.
 pub const STATUS_INFEASIBLE: u8 = 2;
 /// A stage control Hessian or the condensed Hessian was not positive definite (Q not PSD or R not
-/// PD, or overflow); outputs of that problem are NaN.
+/// PD, or overflow): no optimum exists; the outputs are the last finite U iterate (else U = 0) and
+/// its rollout, never NaN.
 pub const STATUS_NOT_PD: u8 = 3;
 
 /// The float types the solver runs in (f32, f64).
@@ -233,6 +246,10 @@ pub struct SolutionView<'a, T> {
     pub active: &'a [u8],
     /// `Solution::cond`, or empty (then the backward pass re-forms the factor where needed).
     pub cond: &'a [f64],
+    /// `Solution::status` `[B]`, or empty (every problem solved). A problem whose status is not
+    /// `STATUS_OK` gets an exactly zero gradient (it has no implicit gradient, and a NaN one
+    /// would poison every shared weight).
+    pub status: &'a [u8],
 }
 
 impl<T> Solution<T> {
@@ -244,6 +261,7 @@ impl<T> Solution<T> {
             factor: &self.factor,
             active: &self.active,
             cond: &self.cond,
+            status: &self.status,
         }
     }
 }
@@ -258,6 +276,9 @@ pub struct Grads<T> {
     pub h: Vec<T>,
     pub v_ref: Vec<T>,
     pub wheelbase: Vec<T>,
+    /// `[B]`: 1 where the problem was solved but its adjoint could not be (a singular KKT system
+    /// at a degenerate active set); that problem's gradient is zero.
+    pub adjoint_failed: Vec<u8>,
 }
 
 /// Number of bound slots per problem for horizon `t`: `4T + 2(T − 1)`.
@@ -265,8 +286,11 @@ pub fn num_bound_slots(t: usize) -> usize {
     num_constraints(t)
 }
 
-fn check_len<T>(arg: &'static str, s: &[T], want: usize, shape: &str) -> Result<()> {
-    if s.len() != want {
+/// `s` must hold the element count of `dims` (a product that overflows matches nothing: no
+/// array that large exists).
+fn check_len<T>(arg: &'static str, s: &[T], dims: &[usize], shape: &str) -> Result<()> {
+    if Some(s.len()) != shape_len(dims) {
+        let want = shape_len(dims).map_or_else(|| "more".to_string(), |n| n.to_string());
         return Err(Error::invalid(
             arg,
             format!("expected {want} values ({shape}), got {}", s.len()),
@@ -298,22 +322,22 @@ impl<T: Real> Problem<'_, T> {
     /// Validates lengths, finiteness and ranges (argument names as in the Python API).
     pub fn validate(&self) -> Result<()> {
         let (b, t) = (self.batch, self.horizon);
-        if t < 2 {
+        if !(2..=MAX_HORIZON).contains(&t) {
             return Err(Error::invalid(
                 "Q",
-                format!("horizon T must be >= 2, got {t}"),
+                format!("horizon T must be in [2, {MAX_HORIZON}], got {t}"),
             ));
         }
         if !positive(self.dt) {
             return Err(Error::invalid("dt", "must be finite and > 0"));
         }
-        check_len("x0", self.x0, b * 4, "[B, 4]")?;
-        check_len("Q", self.q, b * t * 16, "[B, T, 4, 4]")?;
-        check_len("R", self.r, b * t * 4, "[B, T, 2, 2]")?;
-        check_len("g", self.g, b * t * 4, "[B, T, 4]")?;
-        check_len("h", self.h, b * t * 2, "[B, T, 2]")?;
-        check_len("v_ref", self.v_ref, b * t, "[B, T]")?;
-        check_len("wheelbase", self.wheelbase, b, "[B]")?;
+        check_len("x0", self.x0, &[b, 4], "[B, 4]")?;
+        check_len("Q", self.q, &[b, t, 16], "[B, T, 4, 4]")?;
+        check_len("R", self.r, &[b, t, 4], "[B, T, 2, 2]")?;
+        check_len("g", self.g, &[b, t, 4], "[B, T, 4]")?;
+        check_len("h", self.h, &[b, t, 2], "[B, T, 2]")?;
+        check_len("v_ref", self.v_ref, &[b, t], "[B, T]")?;
+        check_len("wheelbase", self.wheelbase, &[b], "[B]")?;
         for (arg, s) in [
             ("x0", self.x0),
             ("Q", self.q),
@@ -335,18 +359,18 @@ impl<T: Real> Problem<'_, T> {
 impl<T: Real> Bounds<'_, T> {
     fn validate(&self, b: usize, t: usize) -> Result<()> {
         if let Some(v) = self.v_max {
-            check_len("v_max", v, b, "[B]")?;
+            check_len("v_max", v, &[b], "[B]")?;
             check_finite("v_max", v)?;
             if v.iter().any(|&x| !positive(x)) {
                 return Err(Error::invalid("v_max", "must be > 0"));
             }
         }
         if let Some(u) = self.u_min {
-            check_len("u_min", u, b * t * 2, "[B, T, 2]")?;
+            check_len("u_min", u, &[b, t, 2], "[B, T, 2]")?;
             check_finite("u_min", u)?;
         }
         if let Some(u) = self.u_max {
-            check_len("u_max", u, b * t * 2, "[B, T, 2]")?;
+            check_len("u_max", u, &[b, t, 2], "[B, T, 2]")?;
             check_finite("u_max", u)?;
         }
         if let (Some(lo), Some(hi)) = (self.u_min, self.u_max) {
@@ -513,23 +537,31 @@ pub fn solve<T: Real>(p: &Problem<'_, T>, bounds: Option<&Bounds<'_, T>>) -> Res
         bd.validate(b, t)?;
     }
     let out_tol = T::FEAS_TOL.max(f64::FEAS_TOL);
+    // b·t·16 = Q's length (validated), so the per-input sizes below cannot overflow; the
+    // condensed factor [B, 2T, 2T] can, and is checked. Every buffer is allocated fallibly.
     let m = num_constraints(t);
     let mut sol = Solution {
-        x: vec![T::zero(); b * t * 4],
-        u: vec![T::zero(); b * t * 2],
-        lam: vec![0.0; b * t * 4],
-        factor: vec![0.0; b * t * FACTOR_LEN],
+        x: try_filled(b * t * 4, T::zero(), "X")?,
+        u: try_filled(b * t * 2, T::zero(), "U")?,
+        lam: try_filled(b * t * 4, 0.0, "lam")?,
+        factor: try_filled(b * t * FACTOR_LEN, 0.0, "factor")?,
         mu: Vec::new(),
         active: Vec::new(),
-        status: vec![STATUS_OK; b],
+        status: try_filled(b, STATUS_OK, "status")?,
         cond: Vec::new(),
     };
-    let n2 = 4 * t * t;
+    if b == 0 {
+        return Ok(sol);
+    }
     // Without bounds, one dummy slot per problem keeps the parallel zip below aligned.
-    let (cond_len, m_len) = if bounds.is_some() { (n2, m) } else { (1, 1) };
-    let mut cond = vec![0.0; b * cond_len];
-    let mut mu = vec![0.0; b * m_len];
-    let mut active = vec![0u8; b * m_len];
+    let (cond_len, m_len) = if bounds.is_some() {
+        (size_mul(4 * t, t, "cond")?, m)
+    } else {
+        (1, 1)
+    };
+    let mut cond = try_filled(size_mul(b, cond_len, "cond")?, 0.0, "cond")?;
+    let mut mu = try_filled(b * m_len, 0.0, "mu")?;
+    let mut active = try_filled(b * m_len, 0u8, "active")?;
     /// Per-task scratch: the widened inputs and bounds, and X, U in f64 before rounding.
     #[derive(Default)]
     struct Scratch {
@@ -603,10 +635,8 @@ fn solve_one<T: Real>(
     let t = p.horizon;
     let one = One::wide(p, i, inp);
     if !one.factorise(fac) {
-        for s in [&mut *x, &mut *u, &mut *lam] {
-            s.fill(f64::NAN);
-        }
-        return STATUS_NOT_PD;
+        // No optimum exists; `u` is still all zeros: the coasting rollout.
+        return not_pd(&one, x, u, lam);
     }
     one.linear_solve(fac, one.x0, one.g, one.h, x, u);
     if let Some(bd) = bounds {
@@ -623,10 +653,7 @@ fn solve_one<T: Real>(
             let c = cond.get_or_insert_with(|| Condensed::new(t));
             let st = solve_constrained(&one, &cons, bd.max_iter, c, x, u, mu, act);
             if st == STATUS_NOT_PD {
-                for s in [&mut *x, &mut *u, &mut *lam] {
-                    s.fill(f64::NAN);
-                }
-                return st;
+                return not_pd(&one, x, u, lam);
             }
             lfac.copy_from_slice(c.factor());
             one.costates(one.g, x, Some((mu, act)), lam);
@@ -635,6 +662,23 @@ fn solve_one<T: Real>(
     }
     one.costates(one.g, x, None, lam);
     STATUS_OK
+}
+
+/// Outputs of a problem whose Hessian is not positive definite (no optimum exists): the last
+/// finite iterate of U (the unconstrained Riccati solution or the active set's, else zeros) and
+/// its rollout, so that nothing non-finite leaves the solver; `lam` zero (unused: the backward
+/// pass gives such a problem a zero gradient).
+fn not_pd(one: &One<'_, f64>, x: &mut [f64], u: &mut [f64], lam: &mut [f64]) -> u8 {
+    if !u.iter().all(|v| v.is_finite()) {
+        u.fill(0.0);
+    }
+    one.rollout(u, x);
+    if !x.iter().all(|v| v.is_finite()) {
+        u.fill(0.0);
+        one.rollout(u, x);
+    }
+    lam.fill(0.0);
+    STATUS_NOT_PD
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -666,7 +710,9 @@ fn solve_constrained<T: Real>(
 /// Gradients of a loss with incoming gradients `grad_x [B, T, 4]` (∂L/∂X, including X_0 = x0,
 /// which passes straight to x0) and `grad_u [B, T, 2]`, at the solution `sol` of `p`; computed in
 /// f64 (module docs). NaN / inf in the incoming gradients propagate (as in any torch op): they
-/// reach the gradients of their own problem only.
+/// reach the gradients of their own problem only. A problem that was not solved (`sol.status`
+/// not OK) or whose adjoint fails (`Grads::adjoint_failed`) gets exactly zero gradients, whatever
+/// its incoming gradients; the others are unaffected.
 pub fn backward<T: Real>(
     p: &Problem<'_, T>,
     sol: &SolutionView<'_, T>,
@@ -676,28 +722,36 @@ pub fn backward<T: Real>(
     p.validate()?;
     let (b, t) = (p.batch, p.horizon);
     let m = num_constraints(t);
-    check_len("grad_x", grad_x, b * t * 4, "[B, T, 4]")?;
-    check_len("grad_u", grad_u, b * t * 2, "[B, T, 2]")?;
-    check_len("x", sol.x, b * t * 4, "[B, T, 4]")?;
-    check_len("u", sol.u, b * t * 2, "[B, T, 2]")?;
-    check_len("lam", sol.lam, b * t * 4, "[B, T, 4]")?;
-    check_len("factor", sol.factor, b * t * FACTOR_LEN, "[B, T, 11]")?;
+    check_len("grad_x", grad_x, &[b, t, 4], "[B, T, 4]")?;
+    check_len("grad_u", grad_u, &[b, t, 2], "[B, T, 2]")?;
+    check_len("x", sol.x, &[b, t, 4], "[B, T, 4]")?;
+    check_len("u", sol.u, &[b, t, 2], "[B, T, 2]")?;
+    check_len("lam", sol.lam, &[b, t, 4], "[B, T, 4]")?;
+    check_len("factor", sol.factor, &[b, t, FACTOR_LEN], "[B, T, 11]")?;
     if !sol.active.is_empty() {
-        check_len("active", sol.active, b * m, "[B, 6T - 2]")?;
+        check_len("active", sol.active, &[b, m], "[B, 6T - 2]")?;
     }
     if !sol.cond.is_empty() {
-        check_len("cond", sol.cond, b * 4 * t * t, "[B, 2T, 2T]")?;
+        check_len("cond", sol.cond, &[b, 4, t, t], "[B, 2T, 2T]")?;
     }
-    let z = |n: usize| vec![T::zero(); n];
+    if !sol.status.is_empty() {
+        check_len("status", sol.status, &[b], "[B]")?;
+    }
+    // Sizes of validated inputs: no overflow; allocated fallibly all the same.
+    let z = |n: usize| try_filled(n, T::zero(), "gradients");
     let mut gr = Grads {
-        x0: z(b * 4),
-        q: z(b * t * 16),
-        r: z(b * t * 4),
-        g: z(b * t * 4),
-        h: z(b * t * 2),
-        v_ref: z(b * t),
-        wheelbase: z(b),
+        x0: z(b * 4)?,
+        q: z(b * t * 16)?,
+        r: z(b * t * 4)?,
+        g: z(b * t * 4)?,
+        h: z(b * t * 2)?,
+        v_ref: z(b * t)?,
+        wheelbase: z(b)?,
+        adjoint_failed: try_filled(b, 0u8, "adjoint_failed")?,
     };
+    if b == 0 {
+        return Ok(gr);
+    }
     /// Per-task scratch (f64): the widened inputs, incoming gradients and solution of one
     /// problem, and the adjoint's work arrays.
     struct Scratch {
@@ -723,6 +777,7 @@ pub fn backward<T: Real>(
         .zip(gr.h.par_chunks_mut(2 * t))
         .zip(gr.v_ref.par_chunks_mut(t))
         .zip(gr.wheelbase.par_iter_mut())
+        .zip(gr.adjoint_failed.par_iter_mut())
         .enumerate()
         .with_min_len(MIN_PROBLEMS_PER_TASK)
         .for_each_init(
@@ -741,7 +796,10 @@ pub fn backward<T: Real>(
                 act: Vec::with_capacity(m),
                 cond: None,
             },
-            |s, (i, ((((((gx0, gq), grr), gg), gh), gv), gl))| {
+            |s, (i, (((((((gx0, gq), grr), gg), gh), gv), gl), failed))| {
+                if sol.status.get(i).is_some_and(|&st| st != STATUS_OK) {
+                    return; // not solved: the gradient stays exactly zero
+                }
                 let one = One::wide(p, i, &mut s.inp);
                 let gxi = wide(&grad_x[4 * t * i..4 * t * (i + 1)], &mut s.gx);
                 let gui = wide(&grad_u[2 * t * i..2 * t * (i + 1)], &mut s.gu);
@@ -794,10 +852,8 @@ pub fn backward<T: Real>(
                     };
                     let ok = ok && c.adjoint(&cons, &s.act, &s.qadj, &mut s.du, &mut s.dmu);
                     if !ok {
-                        for out in [&mut *gx0, &mut *gq, &mut *grr, &mut *gg, &mut *gh, &mut *gv] {
-                            out.fill(T::c(f64::NAN));
-                        }
-                        *gl = T::c(f64::NAN);
+                        // Nothing was written to this problem's gradients yet: they stay zero.
+                        *failed = 1;
                         return;
                     }
                     // dX from x0 = 0.

@@ -10,28 +10,28 @@
 //!   [`super::pillar_point_features`] on the same points (same f32 arithmetic in the same order).
 //!
 //! The voxeliser works in the `i64` output buffer itself: a parallel pass writes each point's
-//! linear cell index there (or −1), then the numbering pass overwrites it in place with the voxel
-//! index. For one large cloud the numbering is parallel too ([`number_parallel`]); a batch runs its
-//! clouds in parallel, each numbered by one sequential pass right after its cells.
+//! linear cell index there (or −1) ([`point_cells`], the only pass that reads the points), then
+//! the numbering pass overwrites it in place with the voxel index ([`number_cloud`],
+//! [`number_batch`]); a batch numbers its clouds in parallel.
+//!
+//! The numbering of one cloud is one sequential pass (one table lookup a point, ~4 ns). A
+//! parallel numbering was built and measured (every point `fetch_min`s its index into a shared
+//! per-cell table, firsts are counted per chunk, prefix-summed and scattered: same result), and it
+//! was slower on the 2-core machine the benchmarks run on, 1.7x on a 100k-point sweep and 1.7x on
+//! a 1M-point cloud: it makes four random table accesses a point where the sequential pass makes
+//! one. A per-chunk numbering with a merge costs about the same as the sequential pass at two
+//! cores when, as here, voxels are ~15 % of the points (the merge walks every chunk's voxels).
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-use super::{
-    alloc_zeroed, check_points, size_mul, try_with_capacity, with_dense_table, RowPtr, VoxelConfig,
-    MIN_POINTS_PER_TASK,
-};
+use super::{check_points, with_dense_table, RowPtr, VoxelConfig, MIN_POINTS_PER_TASK};
 use crate::error::{Error, Result};
+use crate::mem::{alloc_zeroed, size_mul, try_with_capacity};
 
 /// `point_voxel` of a point that is in no voxel (outside the grid or non-finite).
 pub const NO_VOXEL: i64 = -1;
-
-/// One cloud with at least this many points has its voxels numbered by the parallel pass; below
-/// it the sequential pass is faster (the parallel one makes five passes over the points).
-const PARALLEL_NUMBERING_MIN_POINTS: usize = 1 << 16;
 
 /// Result of [`voxelize_dynamic`] / [`voxelize_dynamic_batch`].
 #[derive(Debug, Clone, PartialEq)]
@@ -44,36 +44,12 @@ pub struct DynamicVoxels {
     pub num_voxels: usize,
 }
 
-#[inline(always)]
-fn cell_i64(cfg: &VoxelConfig, p: &[f32]) -> i64 {
-    // < 2^62 (VoxelConfig's limit), or −1 = NO_VOXEL.
-    cfg.cell_index(p)
-}
-
 /// Pass 1 (parallel): each point's linear cell index (or −1) into `pv`.
 fn write_cells(points: &[f32], num_features: usize, cfg: &VoxelConfig, pv: &mut [i64]) {
-    // With F known at compile time the per-point slice has a fixed length: no bounds checks,
-    // and the finiteness test of the extra features is unrolled.
-    match num_features {
-        3 => write_cells_fixed::<3>(points, cfg, pv),
-        4 => write_cells_fixed::<4>(points, cfg, pv),
-        5 => write_cells_fixed::<5>(points, cfg, pv),
-        f => pv
-            .par_iter_mut()
-            .zip(points.par_chunks_exact(f))
-            .with_min_len(MIN_POINTS_PER_TASK)
-            .for_each(|(d, p)| *d = cell_i64(cfg, p)),
-    }
-}
-
-fn write_cells_fixed<const F: usize>(points: &[f32], cfg: &VoxelConfig, pv: &mut [i64]) {
-    pv.par_iter_mut()
-        .zip(points.par_chunks_exact(F))
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|(d, p)| {
-            let p: &[f32; F] = p.try_into().unwrap_or(&[0.0; F]);
-            *d = cell_i64(cfg, p);
-        });
+    let kernel = cfg.kernel();
+    pv.par_chunks_mut(MIN_POINTS_PER_TASK)
+        .zip(points.par_chunks(MIN_POINTS_PER_TASK * num_features))
+        .for_each(|(d, p)| kernel.fill(p, num_features, d));
 }
 
 /// Room for the voxel list: never more voxels than points or cells.
@@ -125,159 +101,62 @@ fn number_sequential(pv: &mut [i64], cfg: &VoxelConfig) -> Result<Vec<u64>> {
     Ok(cells)
 }
 
-/// The shared cell table of [`number_parallel`]: one `u32` per cell, `u32::MAX` between calls.
-static SHARED_TABLE: Mutex<Vec<AtomicU32>> = Mutex::new(Vec::new());
-/// High bit of a [`SHARED_TABLE`] entry: the entry holds a voxel index, not a point index.
-const VOXEL_FLAG: u32 = 1 << 31;
-const EMPTY: u32 = u32::MAX;
-
-/// Parallel numbering of one cloud (same result as [`number_sequential`]). `pv` holds cell
-/// indices in, voxel indices out. Returns `None` (nothing changed) when the shared table is busy
-/// (another thread is in here) or the cloud / grid do not fit its 31-bit entries; the caller then
-/// numbers sequentially.
-///
-/// With `first(c)` the smallest point index in cell `c`, voxels numbered by first appearance are
-/// the cells ranked by `first(c)`; so: (a) every point `fetch_min`s its index into its cell's
-/// entry; (b) point `i` is the first of its cell iff the entry equals `i`, and per chunk of points
-/// the firsts are counted; (c) a prefix sum over the chunks gives each chunk's first voxel index,
-/// and each first point stores its voxel index, flagged, in the entry (no other point's entry
-/// equals its own index any more, flagged or not, so (b)'s test is unaffected even mid-pass);
-/// (d) every point reads its voxel from the entry; (e) the touched entries are reset.
-fn number_parallel(pv: &mut [i64], cfg: &VoxelConfig) -> Option<Result<Vec<u64>>> {
-    let n = pv.len();
-    if !cfg.dense() || n >= VOXEL_FLAG as usize {
-        return None;
-    }
-    let mut guard = SHARED_TABLE.try_lock().ok()?;
-    let cells_n = cfg.num_cells() as usize;
-    if guard.len() < cells_n {
-        let extra = cells_n - guard.len();
-        if guard.try_reserve_exact(extra).is_err() {
-            return Some(Err(Error::OutOfMemory(format!(
-                "cannot allocate a cell table of {cells_n} entries"
-            ))));
-        }
-        guard.resize_with(cells_n, || AtomicU32::new(EMPTY));
-    }
-    let table = &guard[..cells_n];
-
-    // (a) first point per cell.
-    pv.par_iter()
-        .enumerate()
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|(i, &c)| {
-            if c >= 0 {
-                let e = &table[c as usize];
-                // Most points find a smaller index already there: a plain load avoids the
-                // read-modify-write.
-                if (i as u32) < e.load(Ordering::Relaxed) {
-                    e.fetch_min(i as u32, Ordering::Relaxed);
-                }
-            }
-        });
-    // (b) firsts per chunk.
-    let chunk = n
-        .div_ceil(rayon::current_num_threads() * 4)
-        .max(MIN_POINTS_PER_TASK);
-    let is_first =
-        |i: usize, c: i64| c >= 0 && table[c as usize].load(Ordering::Relaxed) == i as u32;
-    let counts: Vec<usize> = pv
-        .par_chunks(chunk)
-        .enumerate()
-        .map(|(k, part)| {
-            let base = k * chunk;
-            part.iter()
-                .enumerate()
-                .filter(|&(j, &c)| is_first(base + j, c))
-                .count()
-        })
-        .collect();
-    let mut starts = Vec::with_capacity(counts.len());
-    let mut m = 0usize;
-    for &c in &counts {
-        starts.push(m);
-        m += c;
-    }
-    let mut cells = match try_with_capacity::<u64>(m, "voxel cells") {
-        Ok(v) => v,
-        Err(e) => {
-            reset_points(pv, table);
-            return Some(Err(e));
-        }
-    };
-    // SAFETY of the spare-capacity writes below: every voxel index in 0..m is written exactly
-    // once (chunk k's firsts get starts[k] .. starts[k] + counts[k]).
-    let spare = RowPtrU64(cells.spare_capacity_mut().as_mut_ptr() as *mut u64);
-    // (c) voxel index of each first point, flagged, into its cell's entry; its cell into `cells`.
-    pv.par_chunks(chunk)
-        .zip(starts.par_iter())
-        .enumerate()
-        .for_each(|(k, (part, &start))| {
-            let base = k * chunk;
-            let mut v = start;
-            for (j, &c) in part.iter().enumerate() {
-                if is_first(base + j, c) {
-                    table[c as usize].store(v as u32 | VOXEL_FLAG, Ordering::Relaxed);
-                    // SAFETY: v < m = capacity, and no other task writes index v.
-                    unsafe { spare.get().add(v).write(c as u64) };
-                    v += 1;
-                }
-            }
-        });
-    // SAFETY: all m entries were initialised by pass (c).
-    unsafe { cells.set_len(m) };
-    // (d) every point's voxel.
-    pv.par_iter_mut()
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|d| {
-            if *d >= 0 {
-                *d = i64::from(table[*d as usize].load(Ordering::Relaxed) & !VOXEL_FLAG);
-            }
-        });
-    // (e) reset.
-    cells
-        .par_iter()
-        .with_min_len(MIN_POINTS_PER_TASK)
-        .for_each(|&c| table[c as usize].store(EMPTY, Ordering::Relaxed));
-    Some(Ok(cells))
+/// Each point's cell (or −1), for one cloud or several: the first of the voxeliser's two phases,
+/// and the only one that reads the points. The bindings run it before releasing the GIL, in place
+/// of the copy of the points other ops make (it writes 8 bytes a point, a copy would write 4·F,
+/// and the points are then never needed again); [`number_cloud`] / [`number_batch`] finish.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointCells {
+    /// `[ΣN_b]` linear cell indices (or −1), overwritten in place by the voxel indices.
+    cells: Vec<i64>,
+    /// `N_b` per cloud.
+    sizes: Vec<usize>,
 }
 
-/// Resets the table entries of the cells still named in `pv` (error path of [`number_parallel`]).
-fn reset_points(pv: &[i64], table: &[AtomicU32]) {
-    pv.par_iter().for_each(|&c| {
-        if c >= 0 {
-            table[c as usize].store(EMPTY, Ordering::Relaxed);
-        }
-    });
-}
-
-/// A raw pointer into spare capacity, shared by the tasks of [`number_parallel`] (each writes
-/// its own disjoint indices).
-#[derive(Clone, Copy)]
-struct RowPtrU64(*mut u64);
-unsafe impl Send for RowPtrU64 {}
-unsafe impl Sync for RowPtrU64 {}
-impl RowPtrU64 {
-    fn get(self) -> *mut u64 {
-        self.0
-    }
-}
-
-/// Voxelises one cloud of `points.len() / num_features` points (row-major `[N, F]`) without
-/// padding: coords `[M, 3]` (z, y, x) and the voxel of each point (module docs).
-pub fn voxelize_dynamic(
-    points: &[f32],
+/// Phase 1 of [`voxelize_dynamic`] / [`voxelize_dynamic_batch`] (see [`PointCells`]): the
+/// clouds are row-major `[N_b, F]`, all with the same F.
+pub fn point_cells(
+    clouds: &[&[f32]],
     num_features: usize,
     cfg: &VoxelConfig,
-) -> Result<DynamicVoxels> {
-    let n = check_points(points, num_features)?;
-    let mut pv: Vec<i64> = alloc_zeroed(n, "point_voxel")?;
-    write_cells(points, num_features, cfg, &mut pv);
-    let parallel = n >= PARALLEL_NUMBERING_MIN_POINTS && rayon::current_num_threads() > 1;
-    let cells = match parallel.then(|| number_parallel(&mut pv, cfg)).flatten() {
-        Some(r) => r?,
-        None => number_sequential(&mut pv, cfg)?,
-    };
+) -> Result<PointCells> {
+    let mut sizes = try_with_capacity(clouds.len(), "clouds")?;
+    for cloud in clouds {
+        sizes.push(check_points(cloud, num_features)?);
+    }
+    if i32::try_from(clouds.len()).is_err() {
+        return Err(Error::invalid(
+            "clouds",
+            format!("at most {} clouds, got {}", i32::MAX, clouds.len()),
+        ));
+    }
+    // The clouds exist, so their total length does not overflow.
+    let total: usize = sizes.iter().sum();
+    let mut cells: Vec<i64> = alloc_zeroed(total, "point_voxel")?;
+    let mut parts: Vec<&mut [i64]> = try_with_capacity(clouds.len(), "clouds")?;
+    let mut rest: &mut [i64] = &mut cells;
+    for &n in &sizes {
+        let (head, tail) = rest.split_at_mut(n);
+        parts.push(head);
+        rest = tail;
+    }
+    parts
+        .into_par_iter()
+        .zip(clouds.par_iter())
+        .for_each(|(part, cloud)| write_cells(cloud, num_features, cfg, part));
+    Ok(PointCells { cells, sizes })
+}
+
+/// Phase 2 for one cloud: coords `[M, 3]` (z, y, x) and the voxel of each point.
+pub fn number_cloud(pc: PointCells, cfg: &VoxelConfig) -> Result<DynamicVoxels> {
+    if pc.sizes.len() != 1 {
+        return Err(Error::invalid(
+            "points",
+            format!("expected one cloud, got {}", pc.sizes.len()),
+        ));
+    }
+    let mut pv = pc.cells;
+    let cells = number_sequential(&mut pv, cfg)?;
     let m = cells.len();
     let mut coords = try_with_capacity(size_mul(m, 3, "coords")?, "coords")?;
     coords.extend(cells.iter().flat_map(|&c| cfg.zyx_of(c)));
@@ -288,47 +167,27 @@ pub fn voxelize_dynamic(
     })
 }
 
-/// Voxelises several clouds (each row-major `[N_b, F]`, same F) in parallel: coords `[M, 4]` as
-/// (cloud, z, y, x) with the voxels of cloud b after those of cloud b − 1, and `point_voxel`
-/// `[ΣN_b]` for the concatenation of the clouds, indexing into those coords.
-pub fn voxelize_dynamic_batch(
-    clouds: &[&[f32]],
-    num_features: usize,
-    cfg: &VoxelConfig,
-) -> Result<DynamicVoxels> {
-    let mut sizes = Vec::with_capacity(clouds.len());
-    for cloud in clouds {
-        sizes.push(check_points(cloud, num_features)?);
-    }
-    let total: usize = sizes.iter().sum();
-    if i32::try_from(clouds.len()).is_err() {
-        return Err(Error::invalid(
-            "clouds",
-            format!("at most {} clouds, got {}", i32::MAX, clouds.len()),
-        ));
-    }
-    let mut pv: Vec<i64> = alloc_zeroed(total, "point_voxel")?;
-    let mut parts: Vec<&mut [i64]> = Vec::with_capacity(clouds.len());
-    let mut rest: &mut [i64] = &mut pv;
+/// Phase 2 for a batch: coords `[M, 4]` (cloud, z, y, x), the voxels of cloud b after those of
+/// cloud b − 1, and each point's voxel in those coords. The clouds are numbered in parallel, each
+/// by one sequential pass.
+pub fn number_batch(pc: PointCells, cfg: &VoxelConfig) -> Result<DynamicVoxels> {
+    let PointCells { mut cells, sizes } = pc;
+    let mut parts: Vec<&mut [i64]> = try_with_capacity(sizes.len(), "clouds")?;
+    let mut rest: &mut [i64] = &mut cells;
     for &n in &sizes {
         let (head, tail) = rest.split_at_mut(n);
         parts.push(head);
         rest = tail;
     }
-    // Each cloud: its cells, then its sequential numbering while they are still in cache (the
-    // clouds are the parallelism); voxel indices local to the cloud.
-    let cells: Vec<Vec<u64>> = parts
+    // Voxel indices local to each cloud first.
+    let voxel_cells: Vec<Vec<u64>> = parts
         .par_iter_mut()
-        .zip(clouds.par_iter())
-        .map(|(part, cloud)| {
-            write_cells(cloud, num_features, cfg, part);
-            number_sequential(part, cfg)
-        })
+        .map(|part| number_sequential(part, cfg))
         .collect::<Result<_>>()?;
     // Offsets: voxels of cloud b follow those of clouds 0 … b − 1.
-    let mut offsets = Vec::with_capacity(cells.len());
+    let mut offsets = try_with_capacity(voxel_cells.len(), "clouds")?;
     let mut m = 0usize;
-    for c in &cells {
+    for c in &voxel_cells {
         offsets.push(m as i64);
         m += c.len();
     }
@@ -345,18 +204,50 @@ pub fn voxelize_dynamic_batch(
                     }
                 });
         });
-    let mut coords = try_with_capacity(size_mul(m, 4, "coords")?, "coords")?;
-    for (b, c) in cells.iter().enumerate() {
-        for &cell in c {
-            coords.push(b as i32);
-            coords.extend_from_slice(&cfg.zyx_of(cell));
-        }
+    // Coords, cloud by cloud in parallel, each into its own rows.
+    let mut coords: Vec<i32> = alloc_zeroed(size_mul(m, 4, "coords")?, "coords")?;
+    let mut rows: Vec<&mut [i32]> = try_with_capacity(voxel_cells.len(), "clouds")?;
+    let mut rest: &mut [i32] = &mut coords;
+    for c in &voxel_cells {
+        let (head, tail) = rest.split_at_mut(4 * c.len());
+        rows.push(head);
+        rest = tail;
     }
+    rows.into_par_iter()
+        .zip(voxel_cells.par_iter())
+        .enumerate()
+        .for_each(|(b, (out, c))| {
+            for (row, &cell) in out.chunks_exact_mut(4).zip(c) {
+                let [z, y, x] = cfg.zyx_of(cell);
+                row.copy_from_slice(&[b as i32, z, y, x]);
+            }
+        });
     Ok(DynamicVoxels {
         coords,
-        point_voxel: pv,
+        point_voxel: cells,
         num_voxels: m,
     })
+}
+
+/// Voxelises one cloud of `points.len() / num_features` points (row-major `[N, F]`) without
+/// padding: coords `[M, 3]` (z, y, x) and the voxel of each point (module docs).
+pub fn voxelize_dynamic(
+    points: &[f32],
+    num_features: usize,
+    cfg: &VoxelConfig,
+) -> Result<DynamicVoxels> {
+    number_cloud(point_cells(&[points], num_features, cfg)?, cfg)
+}
+
+/// Voxelises several clouds (each row-major `[N_b, F]`, same F) in parallel: coords `[M, 4]` as
+/// (cloud, z, y, x) with the voxels of cloud b after those of cloud b − 1, and `point_voxel`
+/// `[ΣN_b]` for the concatenation of the clouds, indexing into those coords.
+pub fn voxelize_dynamic_batch(
+    clouds: &[&[f32]],
+    num_features: usize,
+    cfg: &VoxelConfig,
+) -> Result<DynamicVoxels> {
+    number_batch(point_cells(clouds, num_features, cfg)?, cfg)
 }
 
 /// The valid points grouped by voxel: `order [N']` the indices of the points with a voxel,
@@ -567,7 +458,6 @@ mod tests {
 
     #[test]
     fn matches_reference_small_and_large() {
-        // 3000 points: sequential numbering; 200k: the parallel one (when threads > 1).
         for (n, seed) in [(0usize, 1u64), (3000, 2), (200_000, 3)] {
             for f in [3usize, 4, 6] {
                 let pts = cloud(n, f, seed + f as u64);
@@ -578,24 +468,6 @@ mod tests {
                 assert_eq!(d.num_voxels, coords.len() / 3);
             }
         }
-    }
-
-    #[test]
-    fn parallel_numbering_equals_sequential() {
-        let c = cfg();
-        let pts = cloud(150_000, 4, 9);
-        let mut a = vec![0i64; 150_000];
-        write_cells(&pts, 4, &c, &mut a);
-        let mut b = a.clone();
-        // Other tests may hold the shared table for a moment: retry until it is free.
-        let ca = loop {
-            if let Some(r) = number_parallel(&mut a, &c) {
-                break r.unwrap();
-            }
-            std::thread::yield_now();
-        };
-        let cb = number_sequential(&mut b, &c).unwrap();
-        assert_eq!((ca, a), (cb, b));
     }
 
     #[test]
