@@ -17,6 +17,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"riskmm {riskmm.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     _add_synth(sub)
+    from riskmm import demo, evaluate, train, viz
+
+    train.add_parser(sub)
+    evaluate.add_parser(sub)
+    viz.add_parser(sub)
+    demo.add_parser(sub)
     return parser
 
 
