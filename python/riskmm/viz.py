@@ -136,7 +136,10 @@ def scene_figure(
         ax.set_xlabel("x (m)", fontsize=8)
         ax.set_ylabel("y (m)", fontsize=8)
         ax.tick_params(labelsize=7)
-    axes[0].legend(fontsize=6, loc="upper left", markerscale=8, ncol=2)
+    legend = axes[0].legend(fontsize=6, loc="upper left", ncol=2)
+    for handle in legend.legend_handles:  # the LiDAR dots are tiny; show them legibly
+        if hasattr(handle, "set_sizes"):
+            handle.set_sizes([12])
     axes[1].legend(fontsize=6, loc="upper left")
     fig.suptitle(f"{batch['scenario'][b]} t={batch['timestamp'][b]}", fontsize=9)
     fig.tight_layout()

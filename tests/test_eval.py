@@ -1,0 +1,144 @@
+"""riskmm eval / viz: every DESIGN §7 metric on a tiny set, the references, the sweep figure, and
+the one-line exit 2 for missing, truncated, corrupt and foreign checkpoints (stand-in model of
+tests/_standin.py; the real model's run is the demo test)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from _standin import standin_factory
+from _tiny_data import tiny_synth
+
+from riskmm.cli import build_parser
+from riskmm.config import load_config
+from riskmm.data import toy_batch
+from riskmm.evaluate import METRICS, evaluate, markdown_table, plot_sweep, run_cli, sweep
+from riskmm.train import EXIT_BAD_INPUT, train
+from riskmm.viz import render
+
+HERE = Path(__file__).parent
+
+
+class ToySource:
+    """Toy batches (riskmm.data.toy_batch, the collate layout) as a sample source."""
+
+    def __init__(self, cfg, n):
+        self.cfg, self.n = cfg, n
+
+    def __len__(self):
+        return self.n
+
+    def batch(self, indices):
+        return toy_batch(self.cfg.data, batch_size=len(indices), seed=int(indices[0]))
+
+    def batches(self, lists):
+        for b in lists:
+            yield self.batch(b)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_synth(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(data, tmp_path_factory):
+    cfg = load_config("demo", ["train.steps_stage1=1", "train.steps_stage2=1"])
+    run = tmp_path_factory.mktemp("run")
+    train(cfg, run, data_dir=data, model_factory=standin_factory, progress=False)
+    return run / "checkpoints" / "last.pt"
+
+
+def test_eval_cli_writes_every_metric_and_the_references(data, checkpoint, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    args = build_parser().parse_args(
+        ["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+         "--no-progress", "--set", "data.pos_noise_std=0.2"]
+    )
+    assert run_cli(args, model_factory=standin_factory) == 0
+    res = json.loads(out.read_text())
+    assert list(res["metrics"]) == list(METRICS)
+    assert all(isinstance(res["metrics"][k], float) for k in METRICS)
+    assert res["metrics"]["bits_per_frame"] >= 0 and res["metrics"]["latency_ms"] > 0
+    assert set(res["references"]) == {"constant_velocity", "gt_trajectory"}
+    assert res["meta"]["frames"] == 6 and res["meta"]["overrides"] == ["data.pos_noise_std=0.2"]
+    table = capsys.readouterr().out
+    assert "| model |" in table and "| constant_velocity |" in table and "ap@0.5" in table
+
+
+def test_evaluate_on_toy_batches_gives_the_expected_numbers():
+    cfg = load_config("demo")
+    model = standin_factory(cfg)
+    res = evaluate(model, ToySource(cfg, 3), cfg)
+    m, ref = res["metrics"], res["references"]
+    # The stand-in refines the GT boxes by a few cm: every box is found at IoU 0.5.
+    assert m["ap@0.3"] == pytest.approx(1.0) and m["ap@0.5"] == pytest.approx(1.0)
+    # Toy egos drive straight at a constant 6 m/s: constant velocity is exact.
+    assert ref["constant_velocity"]["ade"] == pytest.approx(0.0, abs=1e-6)
+    assert ref["gt_trajectory"]["ade"] == 0.0
+    # One-sample toy batches have three agents: two senders of 1024 bits each.
+    assert m["bits_per_frame"] == pytest.approx(2 * 1024)
+    assert res["meta"]["planning_scenarios"] == 3
+    assert 0 <= m["cr"] <= 1 and 0 <= m["cr_gt"] <= 1
+
+
+def test_sweep_and_its_figure(tmp_path):
+    cfg = load_config("demo")
+    model = standin_factory(cfg)
+    res = sweep({"a": model}, lambda c: ToySource(c, 1), cfg,
+                grid={"pos_noise_std": (0.5, 1.0), "delay_ms": (300.0,)})
+    assert set(res) == {"clean", "pos_noise_std", "delay_ms"}
+    assert res["pos_noise_std"]["values"] == [0.5, 1.0] and len(res["pos_noise_std"]["a"]) == 2
+    plot_sweep(res, tmp_path / "sweep.png")
+    assert (tmp_path / "sweep.png").stat().st_size > 5000
+    md = markdown_table({"a": res["clean"]["a"]})
+    assert md.count("\n") == 2
+
+
+def test_viz_writes_fig3_and_fig4(tmp_path):
+    cfg = load_config("demo")
+    paths = render(standin_factory(cfg), [toy_batch(cfg.data, batch_size=2)], cfg, tmp_path)
+    assert len(paths) == 4 and all(os.path.getsize(p) > 10000 for p in paths)
+
+
+def _bad_checkpoints(tmp, good: Path):
+    raw = good.read_bytes()
+    (tmp / "truncated.pt").write_bytes(raw[: len(raw) // 2])
+    (tmp / "garbage.pt").write_bytes(b"not a checkpoint at all" * 10)
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, tmp / "foreign.pt")
+    return {
+        "missing": tmp / "missing.pt",
+        "truncated": tmp / "truncated.pt",
+        "garbage": tmp / "garbage.pt",
+        "foreign": tmp / "foreign.pt",
+    }
+
+
+@pytest.mark.parametrize("kind", ["missing", "truncated", "garbage", "foreign"])
+def test_bad_checkpoint_exits_2_with_one_line_naming_the_file(
+    kind, data, checkpoint, tmp_path, capsys
+):
+    path = _bad_checkpoints(tmp_path, checkpoint)[kind]
+    args = build_parser().parse_args(
+        ["eval", "--checkpoint", str(path), "--data", str(data), "--no-progress"]
+    )
+    assert run_cli(args, model_factory=standin_factory) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and err[0].startswith("riskmm eval: error:")
+
+
+def test_bad_checkpoint_from_the_shell_has_no_traceback(data, checkpoint, tmp_path):
+    path = _bad_checkpoints(tmp_path, checkpoint)["truncated"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(HERE.parent / "python"), os.environ.get("PYTHONPATH", "")])}
+    p = subprocess.run(
+        [sys.executable, "-m", "riskmm", "eval", "--checkpoint", str(path), "--data", str(data)],
+        capture_output=True, text=True, env=env, timeout=120,
+    )
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert str(path) in p.stderr
