@@ -11,8 +11,8 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import torch  # noqa: E402
-from _standin import StandIn, standin_factory  # noqa: E402
 
+from _standin import StandIn, standin_factory  # noqa: E402
 from riskmm.cli import build_parser  # noqa: E402
 
 
@@ -31,8 +31,14 @@ def main(argv: list[str]) -> int:
     from riskmm.train import setup_distributed, train
 
     dist = setup_distributed("cpu")
-    res = train(load_config(args.config, args.set), args.out, data_dir=args.data,
-                model_factory=standin_factory, progress=False, dist=dist)
+    res = train(
+        load_config(args.config, args.set),
+        args.out,
+        data_dir=args.data,
+        model_factory=standin_factory,
+        progress=False,
+        dist=dist,
+    )
     torch.save(res.model.state_dict(), f"{save}{dist.rank}.pt")
     if dist.active:
         torch.distributed.destroy_process_group()

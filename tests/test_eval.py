@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from _standin import standin_factory
 from _tiny_data import tiny_synth
-
 from riskmm.cli import build_parser
 from riskmm.config import load_config
 from riskmm.data import toy_batch
@@ -56,8 +56,18 @@ def checkpoint(data, tmp_path_factory):
 def test_eval_cli_writes_every_metric_and_the_references(data, checkpoint, tmp_path, capsys):
     out = tmp_path / "eval.json"
     args = build_parser().parse_args(
-        ["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
-         "--no-progress", "--set", "data.pos_noise_std=0.2"]
+        [
+            "eval",
+            "--checkpoint",
+            str(checkpoint),
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--no-progress",
+            "--set",
+            "data.pos_noise_std=0.2",
+        ]
     )
     assert run_cli(args, model_factory=standin_factory) == 0
     res = json.loads(out.read_text())
@@ -89,8 +99,12 @@ def test_evaluate_on_toy_batches_gives_the_expected_numbers():
 def test_sweep_and_its_figure(tmp_path):
     cfg = load_config("demo")
     model = standin_factory(cfg)
-    res = sweep({"a": model}, lambda c: ToySource(c, 1), cfg,
-                grid={"pos_noise_std": (0.5, 1.0), "delay_ms": (300.0,)})
+    res = sweep(
+        {"a": model},
+        lambda c: ToySource(c, 1),
+        cfg,
+        grid={"pos_noise_std": (0.5, 1.0), "delay_ms": (300.0,)},
+    )
     assert set(res) == {"clean", "pos_noise_std", "delay_ms"}
     assert res["pos_noise_std"]["values"] == [0.5, 1.0] and len(res["pos_noise_std"]["a"]) == 2
     plot_sweep(res, tmp_path / "sweep.png")
@@ -133,11 +147,18 @@ def test_bad_checkpoint_exits_2_with_one_line_naming_the_file(
 
 def test_bad_checkpoint_from_the_shell_has_no_traceback(data, checkpoint, tmp_path):
     path = _bad_checkpoints(tmp_path, checkpoint)["truncated"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(HERE.parent / "python"), os.environ.get("PYTHONPATH", "")])}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(
+            [str(HERE.parent / "python"), os.environ.get("PYTHONPATH", "")]
+        ),
+    }
     p = subprocess.run(
         [sys.executable, "-m", "riskmm", "eval", "--checkpoint", str(path), "--data", str(data)],
-        capture_output=True, text=True, env=env, timeout=120,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
     )
     assert p.returncode == 2
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from _standin import standin_factory
 from _tiny_data import tiny_synth
-
 from riskmm.cli import build_parser
 from riskmm.config import load_config
 from riskmm.train import (
@@ -32,11 +32,23 @@ from riskmm.train import (
 
 HERE = Path(__file__).parent
 CLI = [sys.executable, str(HERE / "_riskmm_standin_cli.py")]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(
-    [str(HERE.parent / "python"), os.environ.get("PYTHONPATH", "")])}
-STEPS = ["--set", "train.steps_stage1=7", "--set", "train.steps_stage2=7",
-         "--set", "train.batch_size=2", "--set", "train.checkpoint_every=4",
-         "--set", "train.num_threads=1"]
+ENV = {
+    **os.environ,
+    "OMP_NUM_THREADS": "1",
+    "PYTHONPATH": os.pathsep.join([str(HERE.parent / "python"), os.environ.get("PYTHONPATH", "")]),
+}
+STEPS = [
+    "--set",
+    "train.steps_stage1=7",
+    "--set",
+    "train.steps_stage2=7",
+    "--set",
+    "train.batch_size=2",
+    "--set",
+    "train.checkpoint_every=4",
+    "--set",
+    "train.num_threads=1",
+]
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +61,19 @@ def _log(run: Path) -> list[dict]:
 
 
 def _train_cmd(data, run, *extra):
-    return [*CLI, "train", "--config", "demo", "--data", str(data), "--out", str(run),
-            "--no-progress", *STEPS, *extra]
+    return [
+        *CLI,
+        "train",
+        "--config",
+        "demo",
+        "--data",
+        str(data),
+        "--out",
+        str(run),
+        "--no-progress",
+        *STEPS,
+        *extra,
+    ]
 
 
 def test_epoch_batches_cover_every_sample_once_and_split_like_distributed_sampler():
@@ -83,11 +106,14 @@ def uninterrupted(data, tmp_path_factory):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
-def test_stop_then_resume_logs_the_uninterrupted_losses_exactly(data, uninterrupted, tmp_path,
-                                                                sig):
+def test_stop_then_resume_logs_the_uninterrupted_losses_exactly(data, uninterrupted, tmp_path, sig):
     run = tmp_path / "run"
-    proc = subprocess.Popen([*CLI[:2], "--slow", "0.15", *_train_cmd(data, run)[2:]], env=ENV,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*CLI[:2], "--slow", "0.15", *_train_cmd(data, run)[2:]],
+        env=ENV,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while time.time() < deadline:  # stop it in stage 2, after a checkpoint (step 4, 8)
         if (run / "log.jsonl").exists() and len(_log(run)) >= 9:
@@ -103,8 +129,12 @@ def test_stop_then_resume_logs_the_uninterrupted_losses_exactly(data, uninterrup
         assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == stopped_at
     else:  # killed: the last checkpoint is older than the log, which resume cuts back
         assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] in (4, 8)
-    subprocess.run([*CLI, "train", "--data", str(data), "--out", str(run), "--resume",
-                    "--no-progress"], env=ENV, check=True, timeout=300)
+    subprocess.run(
+        [*CLI, "train", "--data", str(data), "--out", str(run), "--resume", "--no-progress"],
+        env=ENV,
+        check=True,
+        timeout=300,
+    )
     full, resumed = _log(uninterrupted), _log(run)
     assert [r["step"] for r in resumed] == list(range(1, 15))
     assert resumed == full  # every logged number, bit for bit
@@ -133,8 +163,19 @@ def test_diverging_run_exits_3_with_one_line_and_keeps_a_loadable_last_checkpoin
 ):
     run = tmp_path / "run"
     args = build_parser().parse_args(
-        ["train", "--data", str(data), "--out", str(run), "--no-progress", *STEPS,
-         "--set", "train.lr=1e30", "--set", "train.grad_clip=null"]
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(run),
+            "--no-progress",
+            *STEPS,
+            "--set",
+            "train.lr=1e30",
+            "--set",
+            "train.grad_clip=null",
+        ]
     )
     assert run_cli(args, model_factory=standin_factory) == EXIT_NON_FINITE
     err = capsys.readouterr().err.strip().splitlines()
@@ -148,10 +189,26 @@ def test_diverging_run_exits_3_with_one_line_and_keeps_a_loadable_last_checkpoin
 def test_two_process_gloo_training_keeps_the_replicas_identical(data, tmp_path):
     run = tmp_path / "run"
     prefix = str(tmp_path / "params_rank")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           str(HERE / "_riskmm_standin_cli.py"), "--save-params", prefix,
-           "train", "--data", str(data), "--out", str(run), *STEPS,
-           "--set", "train.steps_stage1=3", "--set", "train.steps_stage2=3"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        str(HERE / "_riskmm_standin_cli.py"),
+        "--save-params",
+        prefix,
+        "train",
+        "--data",
+        str(data),
+        "--out",
+        str(run),
+        *STEPS,
+        "--set",
+        "train.steps_stage1=3",
+        "--set",
+        "train.steps_stage2=3",
+    ]
     subprocess.run(cmd, env=ENV, check=True, timeout=300, capture_output=True)
     p0, p1 = (torch.load(f"{prefix}{r}.pt") for r in (0, 1))
     assert all(torch.equal(p0[k], p1[k]) for k in p0)

@@ -385,8 +385,13 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="runs/demo", metavar="DIR")
     p.add_argument("--quick", action="store_true", help="a small CI-sized run")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override for all three models (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override for all three models (repeatable)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run_cli)
 
@@ -397,8 +402,14 @@ def run_cli(args, model_factory=None) -> int:
     except ValueError as e:
         print(f"riskmm demo: error: {e}", file=sys.stderr)
         return 2
-    rep = run_demo(args.out, quick=args.quick, seed=args.seed, overrides=tuple(args.set),
-                   progress=not args.no_progress, model_factory=model_factory)
+    rep = run_demo(
+        args.out,
+        quick=args.quick,
+        seed=args.seed,
+        overrides=tuple(args.set),
+        progress=not args.no_progress,
+        model_factory=model_factory,
+    )
     from riskmm.evaluate import METRICS, markdown_table
 
     print(markdown_table(rep["rows"], METRICS))

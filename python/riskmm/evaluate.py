@@ -172,8 +172,12 @@ def evaluate(
             acc.add_detection(pb[:, _BOX5], ps, gt[:, _BOX5].astype(np.float64))
             fut = _np(det["future"]).astype(np.float64).reshape(len(pb), -1, 2)
             acc.add_prediction(
-                pb[:, :2], fut, gt[:, :2], _np(batch["gt_future"][b])[m],
-                _np(batch["gt_future_valid"][b])[m].astype(bool), pred_scores=ps,
+                pb[:, :2],
+                fut,
+                gt[:, :2],
+                _np(batch["gt_future"][b])[m],
+                _np(batch["gt_future_valid"][b])[m].astype(bool),
+                pred_scores=ps,
             )
         occ = torch.sigmoid(outputs["occupancy"].float())
         acc.add_occupancy(np.round(_np(occ), 4), _np(batch["occupancy"]))
@@ -225,7 +229,9 @@ def evaluate(
         "metrics": metrics,
         "references": {
             "constant_velocity": {
-                "ade": c["ade"], "cr": c["cr"], "box_collision_rate": c["box_cr"]
+                "ade": c["ade"],
+                "cr": c["cr"],
+                "box_collision_rate": c["box_cr"],
             },
             "gt_trajectory": {"ade": 0.0, "cr": m["cr_gt"], "box_collision_rate": m["box_cr_gt"]},
         },
@@ -288,8 +294,11 @@ def sweep(
 
     Returns ``{"clean": {name: metrics}, "<key>": {"values": [...], name: [metrics, ...]}}``."""
     clean_src = make_source(cfg)
-    out: dict = {"clean": {n: evaluate(m, clean_src, cfg, device=device)["metrics"]
-                           for n, m in models.items()}}
+    out: dict = {
+        "clean": {
+            n: evaluate(m, clean_src, cfg, device=device)["metrics"] for n, m in models.items()
+        }
+    }
     del clean_src
     for key, values in grid.items():
         entry: dict = {"values": [float(v) for v in values]}
@@ -315,8 +324,9 @@ def plot_sweep(result: dict, path: str | os.PathLike, metrics: Sequence[str] = S
 
     keys = [k for k in result if k != "clean"]
     names = list(result["clean"])
-    fig, axes = plt.subplots(len(keys), len(metrics), figsize=(3.0 * len(metrics), 2.4 * len(keys)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(keys), len(metrics), figsize=(3.0 * len(metrics), 2.4 * len(keys)), squeeze=False
+    )
     for i, key in enumerate(keys):
         xs = [0.0, *result[key]["values"]]
         for j, metric in enumerate(metrics):
@@ -351,12 +361,24 @@ def add_parser(sub) -> None:
     p.add_argument("--checkpoint", required=True, metavar="CKPT")
     p.add_argument("--data", required=True, metavar="DIR")
     p.add_argument("--split", default="test")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. data.pos_noise_std=0.4 (repeatable)")
-    p.add_argument("--out", default=None, metavar="F.json",
-                   help="JSON output (default: eval.json next to the checkpoint's run)")
-    p.add_argument("--sweep", action="store_true",
-                   help="also run the robustness grid; writes F.sweep.json and F.sweep.png")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, e.g. data.pos_noise_std=0.4 (repeatable)",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="F.json",
+        help="JSON output (default: eval.json next to the checkpoint's run)",
+    )
+    p.add_argument(
+        "--sweep",
+        action="store_true",
+        help="also run the robustness grid; writes F.sweep.json and F.sweep.png",
+    )
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if present)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run_cli)
@@ -385,16 +407,21 @@ def run_cli(args, model_factory: Callable[[Config], nn.Module] = build_model) ->
         print(f"riskmm eval: error: {str(e).splitlines()[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
     result = evaluate(model, source, cfg, device=device, progress=not args.no_progress)
-    result["meta"].update(checkpoint=os.fspath(args.checkpoint), split=args.split,
-                          step=ckpt["step"], overrides=list(args.set))
+    result["meta"].update(
+        checkpoint=os.fspath(args.checkpoint),
+        split=args.split,
+        step=ckpt["step"],
+        overrides=list(args.set),
+    )
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "eval.json")
     with open(out, "w") as f:
         json.dump(json_safe(result), f, indent=2)
     print(markdown_table(result_rows("model", result)))
     print(f"\nwrote {out}")
     if args.sweep:
-        res = sweep({"model": model}, make_source, cfg, device=device,
-                    progress=not args.no_progress)
+        res = sweep(
+            {"model": model}, make_source, cfg, device=device, progress=not args.no_progress
+        )
         stem = out[: -len(".json")] if out.endswith(".json") else out
         with open(stem + ".sweep.json", "w") as f:
             json.dump(json_safe(res), f, indent=2)

@@ -1,4 +1,4 @@
-"""``riskmm train``: the two-stage training loop (paper Sec. IV "Implementation Details"; DESIGN §7).
+"""``riskmm train``: the two-stage training loop (paper Sec. IV, Implementation Details; DESIGN §7).
 
 One plain loop, read top to bottom in :func:`train`: per optimiser step, set the learning rate,
 take the next batch of the fixed data order, ``outputs = model(batch, stage)``, ``losses =
@@ -122,7 +122,10 @@ class SampleSource:
             self.samples = [
                 dataset[i]
                 for i in tqdm(
-                    range(len(dataset)), desc="building samples", unit="sample", disable=not progress
+                    range(len(dataset)),
+                    desc="building samples",
+                    unit="sample",
+                    disable=not progress,
                 )
             ]
 
@@ -256,7 +259,9 @@ def setup_distributed(device: str | None = None) -> Dist:
 def to_device(batch: dict, device: torch.device) -> dict:
     if device.type == "cpu":
         return batch
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    return {
+        k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()
+    }
 
 
 def _all_reduce_sum(t: torch.Tensor, dist: Dist) -> torch.Tensor:
@@ -300,8 +305,13 @@ def _rng_state() -> dict:
     np_state = np.random.get_state()
     state = {
         "torch": torch.get_rng_state(),
-        "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]),
-                  float(np_state[4])],
+        "numpy": [
+            np_state[0],
+            np_state[1].tolist(),
+            int(np_state[2]),
+            int(np_state[3]),
+            float(np_state[4]),
+        ],
         "python": random.getstate(),
     }
     if torch.cuda.is_available():
@@ -591,7 +601,11 @@ def train(
     from tqdm import tqdm
 
     bar = tqdm(
-        total=total_steps, initial=step, desc="train", unit="step", disable=not (progress and dist.main)
+        total=total_steps,
+        initial=step,
+        desc="train",
+        unit="step",
+        disable=not (progress and dist.main),
     )
     model.train()
     batches = epoch_batches(len(data), tc.batch_size, tc.seed, epoch, dist.rank, dist.world)
@@ -613,8 +627,9 @@ def train(
             # next batch of the fixed order
             if cursor >= len(batches):
                 epoch, cursor = epoch + 1, 0
-                batches = epoch_batches(len(data), tc.batch_size, tc.seed, epoch, dist.rank,
-                                        dist.world)
+                batches = epoch_batches(
+                    len(data), tc.batch_size, tc.seed, epoch, dist.rank, dist.world
+                )
                 batch_iter = data.batches(batches)
             batch = to_device(next(batch_iter), dist.device)
             cursor += 1
@@ -625,12 +640,16 @@ def train(
             names = ["total", *sorted(k for k in losses if k != "total")]
             mpc_failures = outputs.get("mpc_failures") if isinstance(outputs, dict) else None
             report = torch.stack([losses[k].detach().float().reshape(()) for k in names])
-            extra = [float(mpc_failures) if exists(mpc_failures) else 0.0,
-                     float(stop["signal"] != 0)]
+            extra = [
+                float(mpc_failures) if exists(mpc_failures) else 0.0,
+                float(stop["signal"] != 0),
+            ]
             report = torch.cat([report, report.new_tensor(extra)])
             report = _all_reduce_sum(report, dist)  # one all-reduce: losses, failures, stop flag
-            terms = {k: float(v) / dist.world for k, v in zip(names, report[: len(names)].tolist(),
-                                                               strict=True)}
+            terms = {
+                k: float(v) / dist.world
+                for k, v in zip(names, report[: len(names)].tolist(), strict=True)
+            }
             if not all(math.isfinite(v) for v in terms.values()):
                 raise NonFiniteLoss(
                     f"non-finite loss at step {step + 1} (stage {stage}): {_one_line(terms)}"
@@ -644,8 +663,15 @@ def train(
             if exists(tc.grad_clip):
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
             else:
-                grad_norm = float(torch.linalg.vector_norm(
-                    torch.stack([torch.linalg.vector_norm(g) for g in grads]))) if grads else 0.0
+                grad_norm = (
+                    float(
+                        torch.linalg.vector_norm(
+                            torch.stack([torch.linalg.vector_norm(g) for g in grads])
+                        )
+                    )
+                    if grads
+                    else 0.0
+                )
             if not math.isfinite(grad_norm):
                 raise NonFiniteLoss(
                     f"non-finite gradient norm at step {step + 1} (stage {stage}), loss "
@@ -691,8 +717,9 @@ def train(
             signal.signal(sig, h)
     if dist.main and progress:
         dt = time.perf_counter() - t_start
-        print(f"trained {total_steps} steps in {dt:.0f} s; checkpoints in {ckpt_dir}",
-              file=sys.stderr)
+        print(
+            f"trained {total_steps} steps in {dt:.0f} s; checkpoints in {ckpt_dir}", file=sys.stderr
+        )
     return TrainResult(model=model, config=cfg, step=step, run_dir=run_dir)
 
 
@@ -720,10 +747,18 @@ def add_parser(sub) -> None:
     p.add_argument("--config", default="demo", help="shipped config name (demo, paper) or YAML")
     p.add_argument("--data", required=True, metavar="DIR", help="data set root")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. train.lr=1e-3 (repeatable)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue RUN from checkpoints/last.pt (its config; --set still applies)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, e.g. train.lr=1e-3 (repeatable)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue RUN from checkpoints/last.pt (its config; --set still applies)",
+    )
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if present)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(handler=run_cli)

@@ -103,8 +103,15 @@ def scene_figure(
         p = pts[inside]
         if len(p) > 20000:
             p = p[:: len(p) // 20000 + 1]
-        ax.scatter(p[:, 0], p[:, 1], s=0.2, color=colours[i % 10], alpha=0.5,
-                   label=f"agent {i} LiDAR", rasterized=True)
+        ax.scatter(
+            p[:, 0],
+            p[:, 1],
+            s=0.2,
+            color=colours[i % 10],
+            alpha=0.5,
+            label=f"agent {i} LiDAR",
+            rasterized=True,
+        )
     for i, box in enumerate(gt_boxes):
         c = _box_corners(box)
         ax.plot(c[:, 0], c[:, 1], color="green", lw=0.8, label="GT box" if i == 0 else None)
@@ -112,16 +119,23 @@ def scene_figure(
         c = _box_corners(box)
         ax.plot(c[:, 0], c[:, 1], color="red", lw=0.8, label="detection" if i == 0 else None)
         tr = np.concatenate([box[None, :2], fut])
-        ax.plot(tr[:, 0], tr[:, 1], color="orange", lw=0.8,
-                label="predicted future" if i == 0 else None)
+        ax.plot(
+            tr[:, 0], tr[:, 1], color="orange", lw=0.8, label="predicted future" if i == 0 else None
+        )
     ax.plot(gt_path[:, 0], gt_path[:, 1], "k--", lw=1.4, label="GT ego path")
     ax.plot(plan[:, 0], plan[:, 1], color="blue", lw=1.6, marker="o", ms=2, label="planned")
     ax.set_title("LiDAR of all agents, boxes, predictions, plan", fontsize=9)
 
     ax = axes[1]
     risk = np.asarray(interp["risk_map"])[0]
-    im = ax.imshow(risk, origin="lower", extent=(x0, x1, y0, y1), cmap="inferno",
-                   interpolation="nearest", aspect="equal")
+    im = ax.imshow(
+        risk,
+        origin="lower",
+        extent=(x0, x1, y0, y1),
+        cmap="inferno",
+        interpolation="nearest",
+        aspect="equal",
+    )
     fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="attention weight")
     for box in gt_boxes:
         c = _box_corners(box)
@@ -222,8 +236,9 @@ def run_cli(args, model_factory: Callable[[Config], nn.Module] = build_model) ->
     from riskmm.data import V2XSampleDataset, collate
 
     try:
-        model, cfg, _ = model_from_checkpoint(args.checkpoint, args.set,
-                                              model_factory=model_factory)
+        model, cfg, _ = model_from_checkpoint(
+            args.checkpoint, args.set, model_factory=model_factory
+        )
         ds = V2XSampleDataset(args.data, args.split, cfg.data)
         bad = [i for i in args.index if not 0 <= i < len(ds)]
         if bad:
