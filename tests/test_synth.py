@@ -152,16 +152,18 @@ def test_map_pickle_loads_with_the_reader(small_set):
     for scen in sorted(p for p in small_set.glob("*/*") if p.is_dir()):
         vmap = load_vector_map(scen / "map.pkl")
         assert len(vmap.lanes) >= 12 and vmap.crosswalks and vmap.road_lines
-        ids = {ln.id for ln in vmap.lanes}
+        assert vmap.duplicate_keys == 0 and vmap.dynamic_states is None
         for ln in vmap.lanes:
             assert ln.polyline.shape[1] == 3 and len(ln.polyline) >= 2
-            assert set(ln.exit_lanes) <= ids and set(ln.entry_lanes) <= ids
+            assert ln.lane_id == -1 and ln.type == 1
+            # Every entry / exit name resolves to a lane of the map.
+            assert len(vmap.successors(ln)) == len(ln.exit_lanes)
+            assert len(vmap.predecessors(ln)) == len(ln.entry_lanes)
         # The graph is connected: every lane that leads somewhere leads to a lane listing it back.
-        by_id = {ln.id: ln for ln in vmap.lanes}
         for ln in vmap.lanes:
-            for nxt in ln.exit_lanes:
-                assert ln.id in by_id[nxt].entry_lanes
-                np.testing.assert_allclose(ln.polyline[-1], by_id[nxt].polyline[0], atol=1e-6)
+            for nxt in vmap.successors(ln):
+                assert ln.name in nxt.entry_lanes
+                np.testing.assert_allclose(ln.polyline[-1], nxt.polyline[0], atol=1e-6)
 
 
 def test_occlusion_exists_and_cooperation_removes_it(occlusion_set):
@@ -362,7 +364,7 @@ def test_raw_frames_make_a_100ms_delay_pick_the_previous_raw_frame(tmp_path):
     cfg = replace(SMALL, duration_s=1.0, raw_frames=True, split=(1.0, 0.0, 0.0))
     generate_dataset(tmp_path, 1, seed=4, config=cfg, progress=False)
     scen = next(tmp_path.glob("train/*"))
-    sc = dict(history=2, future=1, comm_range=500.0, point_features=False)
+    sc = dict(history=2, future=1, comm_range=500.0)
     ds0 = V2XSampleDataset(tmp_path, "train", SampleConfig(**sc))
     ds1 = V2XSampleDataset(tmp_path, "train", SampleConfig(**sc, delay_ms=100.0))
     assert len(ds0) == len(ds1) == 1  # t = 5 (history t, t - 5; future t + 5)
@@ -376,7 +378,7 @@ def test_raw_frames_make_a_100ms_delay_pick_the_previous_raw_frame(tmp_path):
         assert s1["agent_time_offset"][ai, 0].item() == pytest.approx((t - sent) * 0.1)
         own = read_frame(scen / str(aid) / f"{sent:06d}.yaml").lidar_to_world
         np.testing.assert_allclose(
-            s1["agent_to_ego"][ai, 0].numpy(), np.linalg.inv(ego_T) @ own, atol=1e-4
+            s1["agent_to_ego"][ai].numpy(), np.linalg.inv(ego_T) @ own, atol=1e-4
         )
     assert s0["agent_time_offset"][:, 0].abs().max().item() == 0.0
 
