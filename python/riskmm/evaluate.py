@@ -59,6 +59,7 @@ from riskmm.train import (
     SampleSource,
     build_model,
     model_from_checkpoint,
+    mpc_failure_count,
     to_device,
 )
 
@@ -162,8 +163,8 @@ def evaluate(
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         latency.append(1000.0 * (time.perf_counter() - t0))
-        if "mpc_failures" in outputs:
-            mpc_failures += float(outputs["mpc_failures"])
+        failures = mpc_failure_count(outputs)
+        mpc_failures += failures or 0.0
 
         for b, det in enumerate(dets):
             m = _np(batch["gt_mask"][b]).astype(bool)

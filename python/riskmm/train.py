@@ -464,6 +464,16 @@ class RunLog:
             self.tb.close()
 
 
+def mpc_failure_count(outputs: dict) -> float | None:
+    """MPC problems of this forward that did not end optimal: ``outputs["mpc_failures"]`` if the
+    model reports it, else the count of ``plan_status != 0``; None without a planner."""
+    if "mpc_failures" in outputs:
+        return float(outputs["mpc_failures"])
+    if "plan_status" in outputs:
+        return float((outputs["plan_status"] != 0).sum())
+    return None
+
+
 def _one_line(terms: dict[str, float]) -> str:
     bad = [f"{k}={v}" for k, v in terms.items() if not math.isfinite(v)]
     return ", ".join(bad[:6])
@@ -492,6 +502,7 @@ def train(
     progress: bool = True,
     dist: Dist | None = None,
     handle_signals: bool = True,
+    init_state: dict | None = None,
 ) -> TrainResult:
     """Trains per the module docstring and returns the trained model.
 
@@ -502,6 +513,9 @@ def train(
         resume: continue from ``RUN/checkpoints/last.pt``.
         model_factory: builds the model from the config (:func:`build_model`).
         dist: the torchrun place of this process (:func:`setup_distributed`; default: alone).
+        init_state: a fresh run starts from these weights where names and shapes match the
+            model (e.g. another variant's ``stage1.pt`` model state, to share its scenario
+            awareness); the others keep their initialisation.
 
     Raises:
         NonFiniteLoss, Interrupted: see the module docstring.
@@ -521,6 +535,10 @@ def train(
     model = model_factory(cfg).to(dist.device)
     if exists(ckpt):
         model.load_state_dict(ckpt["model"])
+    elif exists(init_state):
+        own = model.state_dict()
+        fit = {k: v for k, v in init_state.items() if k in own and own[k].shape == v.shape}
+        model.load_state_dict(fit, strict=False)
     broadcast_parameters(model, dist)
     params = [p for p in model.parameters() if p.requires_grad]
 
@@ -638,7 +656,7 @@ def train(
             outputs = model(batch, stage=stage)
             losses = model.loss(outputs, batch)
             names = ["total", *sorted(k for k in losses if k != "total")]
-            mpc_failures = outputs.get("mpc_failures") if isinstance(outputs, dict) else None
+            mpc_failures = mpc_failure_count(outputs)
             report = torch.stack([losses[k].detach().float().reshape(()) for k in names])
             extra = [
                 float(mpc_failures) if exists(mpc_failures) else 0.0,
