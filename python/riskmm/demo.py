@@ -5,8 +5,11 @@
    options is kept between runs.
 2. Build every train and test sample once, in memory (shared by the three models).
 3. Train ``riskmm`` (stage 1 then stage 2, the shipped ``demo`` config), ``ego_only``
-   (``model.fusion = none``: the ego's LiDAR alone) and ``cnn_planner`` (``model.planner = cnn``:
-   no risk map, no MPC) with the same steps and data order, under ``DIR/runs/<name>``.
+   (``model.fusion = none``: the ego's LiDAR alone; both stages) and ``cnn_planner``
+   (``model.planner = cnn``: no risk map, no MPC) with the same steps and data order, under
+   ``DIR/runs/<name>``. The CNN planner's stage 1 would train the same perception on the same
+   objective as riskmm's, so it starts stage 2 from riskmm's ``stage1.pt`` instead (the
+   comparison then isolates the planner, and the demo saves a stage).
 4. Evaluate all on the held-out ``test`` split, with the constant-velocity and GT-trajectory
    references (:mod:`riskmm.evaluate`), and the robustness sweep of ``riskmm`` and ``ego_only``.
 5. Write ``DIR/report.md`` (the table, the figures inline, how to read each), ``DIR/report.json``
@@ -89,7 +92,10 @@ QUICK = DemoSettings(
 
 
 def synth_options(s: DemoSettings, seed: int) -> dict:
+    import riskmm
+
     return {
+        "riskmm": riskmm.__version__,  # a new version may write another format
         "scenes": s.scenes,
         "seed": seed,
         "duration_s": s.duration_s,
@@ -100,16 +106,18 @@ def synth_options(s: DemoSettings, seed: int) -> dict:
     }
 
 
-def ensure_data(root: Path, s: DemoSettings, seed: int, progress: bool) -> bool:
-    """Synthesises the set under ``root`` unless the marker shows the same options; returns
-    whether it was (re)generated."""
+def ensure_data(
+    root: Path, s: DemoSettings, seed: int, progress: bool, force: bool = False
+) -> bool:
+    """Synthesises the set under ``root`` unless the marker shows the same options (or
+    ``force``); returns whether it was (re)generated."""
     from dataclasses import replace
 
     from riskmm.data.synth import SynthConfig, generate_dataset
 
     opts = synth_options(s, seed)
     marker = root / MARKER
-    if marker.is_file():
+    if marker.is_file() and not force:
         try:
             if json.loads(marker.read_text()) == opts:
                 return False
@@ -179,6 +187,7 @@ def run_demo(
     """Runs the demo (module docstring); returns the report dict (also written)."""
     import torch
 
+    from riskmm.data.vector_map import DataError
     from riskmm.evaluate import METRICS, evaluate, json_safe, markdown_table, plot_sweep, sweep
     from riskmm.train import SampleSource, build_model, load_split, train
     from riskmm.viz import render
@@ -203,7 +212,12 @@ def run_demo(
     base = load_config("demo", [*s.overrides, f"train.seed={seed}", *overrides])
     torch.set_num_threads(base.train.num_threads or max(1, min(2, os.cpu_count() or 1)))
     t = time.perf_counter()
-    train_src = load_split(out / "data", "train", base, progress=progress)
+    try:
+        train_src = load_split(out / "data", "train", base, progress=progress)
+    except DataError as e:  # a cached set this riskmm cannot read: synthesise it again
+        say(f"cached set unreadable ({str(e)[:80]}...): synthesising again")
+        ensure_data(out / "data", s, seed, progress, force=True)
+        train_src = load_split(out / "data", "train", base, progress=progress)
     test_src = load_split(out / "data", "test", base, progress=progress)
     timing["samples"] = time.perf_counter() - t
     say(f"{len(train_src)} train and {len(test_src)} test samples in memory")
@@ -215,9 +229,25 @@ def run_demo(
         run = out / "runs" / name
         if run.exists():
             shutil.rmtree(run)
+        init = None
+        if name == "cnn_planner":
+            # Same perception and stage-1 objective as riskmm: start stage 2 from its stage 1.
+            cfg = load_config(
+                "demo",
+                [*s.overrides, f"train.seed={seed}", *overrides, *extra, "train.steps_stage1=0"],
+            )
+            init = torch.load(runs["riskmm"] / "checkpoints" / "stage1.pt", weights_only=True)
+            init = init["model"]
         say(f"training {name} ({cfg.train.steps_stage1} + {cfg.train.steps_stage2} steps)")
         t = time.perf_counter()
-        res = train(cfg, run, data=train_src, model_factory=model_factory, progress=progress)
+        res = train(
+            cfg,
+            run,
+            data=train_src,
+            model_factory=model_factory,
+            progress=progress,
+            init_state=init,
+        )
         timing[f"train_{name}"] = time.perf_counter() - t
         t = time.perf_counter()
         r = evaluate(res.model, test_src, cfg, progress=progress, desc=f"eval {name}")
@@ -322,8 +352,8 @@ def _report_md(rep: dict, metrics, markdown_table) -> str:
         f"![losses]({f['losses']})",
         "",
         "Total training loss per optimiser step (log scale) for the three models; left stage 1 "
-        "(scenario awareness: detection and prediction only, identical objective for riskmm and "
-        "cnn_planner), right stage 2 (the whole pipeline, planning loss included). A curve that "
+        "(scenario awareness: detection and prediction only; cnn_planner shares riskmm's stage "
+        "1), right stage 2 (the whole pipeline, planning loss included). A curve that "
         "still falls at the end means the budget, not the model, limits the table above.",
         "",
         "## Interpretation: risk map and plan (paper Fig. 3)",
