@@ -56,7 +56,9 @@ class DemoSettings:
     split: tuple[float, float, float]
     overrides: tuple[str, ...]  # config overrides for all three models
     sweep: dict  # data key -> values
+    sweep_models: tuple[str, ...]
     viz_samples: int
+    eval_samples: int | None  # test samples evaluated (evenly spaced); None = all
 
 
 FULL = DemoSettings(
@@ -72,7 +74,9 @@ FULL = DemoSettings(
         "heading_noise_std": (0.4, 1.0),
         "delay_ms": (200.0, 500.0),
     },
+    sweep_models=("riskmm", "ego_only"),
     viz_samples=2,
+    eval_samples=None,
 )
 QUICK = DemoSettings(
     scenes=3,
@@ -82,12 +86,15 @@ QUICK = DemoSettings(
     azimuths=512,
     split=(0.67, 0.0, 0.33),
     overrides=(
-        "train.steps_stage1=4",
-        "train.steps_stage2=4",
+        "train.steps_stage1=2",
+        "train.steps_stage2=2",
+        "train.batch_size=1",
         "train.checkpoint_every=100",
     ),
     sweep={"pos_noise_std": (1.0,), "heading_noise_std": (1.0,), "delay_ms": (500.0,)},
+    sweep_models=("riskmm",),
     viz_samples=1,
+    eval_samples=3,
 )
 
 
@@ -186,7 +193,9 @@ def run_demo(
 ) -> dict:
     """Runs the demo (module docstring); returns the report dict (also written)."""
     import torch
+    from torch.utils.data import Subset
 
+    from riskmm.data import V2XSampleDataset
     from riskmm.data.vector_map import DataError
     from riskmm.evaluate import METRICS, evaluate, json_safe, markdown_table, plot_sweep, sweep
     from riskmm.train import SampleSource, build_model, load_split, train
@@ -218,7 +227,11 @@ def run_demo(
         say(f"cached set unreadable ({str(e)[:80]}...): synthesising again")
         ensure_data(out / "data", s, seed, progress, force=True)
         train_src = load_split(out / "data", "train", base, progress=progress)
-    test_src = load_split(out / "data", "test", base, progress=progress)
+    test_ds = V2XSampleDataset(out / "data", "test", base.data)
+    keep = list(range(len(test_ds)))
+    if s.eval_samples is not None and len(keep) > s.eval_samples:
+        keep = np.linspace(0, len(keep) - 1, s.eval_samples).round().astype(int).tolist()
+    test_src = SampleSource(Subset(test_ds, keep), in_memory=True)
     timing["samples"] = time.perf_counter() - t
     say(f"{len(train_src)} train and {len(test_src)} test samples in memory")
 
@@ -270,11 +283,11 @@ def run_demo(
     t = time.perf_counter()
 
     def make_source(c: Config) -> SampleSource:
-        from riskmm.data import V2XSampleDataset
+        return SampleSource(
+            Subset(V2XSampleDataset(out / "data", "test", c.data), keep), in_memory=False
+        )
 
-        return SampleSource(V2XSampleDataset(out / "data", "test", c.data), in_memory=False)
-
-    sw = sweep({k: models[k] for k in ("riskmm", "ego_only")}, make_source, base, grid=s.sweep)
+    sw = sweep({k: models[k] for k in s.sweep_models}, make_source, base, grid=s.sweep)
     timing["sweep"] = time.perf_counter() - t
     plot_sweep(sw, figures / "robustness.png")
     figs["robustness"] = "figures/robustness.png"
@@ -386,11 +399,12 @@ def _report_md(rep: dict, metrics, markdown_table) -> str:
         "",
         f"![robustness]({f['robustness']})",
         "",
-        "AP@0.5, AP@0.7, EPA, ADE and CR of riskmm and ego_only as one perturbation grows at a "
-        "time (x = 0 is the clean data): Gaussian position noise and heading noise on the other "
-        "agents' shared poses, and communication delay. ego_only does not use other agents, so "
-        "its curves are flat; cooperative detection degrades as poses get noisier, and the gap "
-        "between the curves is what cooperation buys at that noise level. Delay needs raw 10 Hz "
+        f"AP@0.5, AP@0.7, EPA, ADE and CR of {' and '.join(rep['sweep']['clean'])} as one "
+        "perturbation grows at a time (x = 0 is the clean data): Gaussian position noise and "
+        "heading noise on the other agents' shared poses, and communication delay. ego_only (when "
+        "shown) does not use other agents, so its curves are flat; cooperative detection degrades "
+        "as poses get noisier, and the gap between the curves is what cooperation buys at that "
+        "noise level. Delay needs raw 10 Hz "
         "frames; the demo set holds key frames only, so every delay selects the previous key "
         "frame (0.5 s).",
         "",

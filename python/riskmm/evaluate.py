@@ -18,7 +18,8 @@ into :class:`riskmm.metrics.MetricAccumulator`:
   human reference), same code. Samples whose ego future is not fully valid are left out of
   planning;
 * ``bits_per_frame``: ``outputs["bits"] [B, A]`` summed over the non-ego agents (what the ego
-  receives), mean over frames (0 when the model shares nothing, e.g. ``fusion = none``);
+  receives), mean over frames; 0 when the model shares nothing (no ``bits``, or ``model.fusion =
+  none``, whose fusion reads the ego alone, so the others need not send);
 * ``latency_ms``: wall time of forward + detect per scene (mean, the first scene excluded as
   warm-up when there are more).
 
@@ -171,7 +172,7 @@ def evaluate(
             gt = _np(batch["gt_boxes"][b])[m]
             pb, ps = _np(det["boxes"]).astype(np.float64), _np(det["scores"]).astype(np.float64)
             acc.add_detection(pb[:, _BOX5], ps, gt[:, _BOX5].astype(np.float64))
-            fut = _np(det["future"]).astype(np.float64).reshape(len(pb), -1, 2)
+            fut = _np(det["future"]).astype(np.float64).reshape(len(pb), cfg.data.future, 2)
             acc.add_prediction(
                 pb[:, :2],
                 fut,
@@ -200,7 +201,7 @@ def evaluate(
             acc.add_planning(planned, gt_plan, *inputs)
             cv.add_planning(const, gt_plan, *inputs)
 
-        if "bits" in outputs:
+        if "bits" in outputs and cfg.model.fusion != "none":
             bt = _np(outputs["bits"]).astype(np.float64)
             am = _np(batch["agent_mask"]).astype(bool) if "agent_mask" in batch else None
             for b in range(bt.shape[0]):

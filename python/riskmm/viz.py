@@ -94,7 +94,7 @@ def scene_figure(
     scores = _np(det["scores"])
     keep = scores > cfg.model.score_threshold
     boxes = _np(det["boxes"])[keep][:, [0, 1, 3, 4, 6]]
-    futures = _np(det["future"])[keep].reshape(len(boxes), -1, 2)
+    futures = _np(det["future"])[keep].reshape(len(boxes), cfg.data.future, 2)
 
     ax = axes[0]
     colours = plt.cm.tab10.colors
