@@ -49,14 +49,6 @@ def _model_complete() -> bool:
 
 
 @pytest.mark.demo
-def test_quick_demo_plumbing_with_the_stand_in_model(tmp_path):
-    from riskmm.demo import run_demo
-
-    run_demo(tmp_path, quick=True, model_factory=standin_factory, progress=False)
-    _check_report(tmp_path)
-
-
-@pytest.mark.demo
 @pytest.mark.skipif(not _model_complete(), reason="riskmm.models has not got all its stages yet")
 def test_quick_demo_with_the_real_model(tmp_path):
     from riskmm.cli import main

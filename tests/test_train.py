@@ -218,3 +218,77 @@ def test_two_process_gloo_training_keeps_the_replicas_identical(data, tmp_path):
     log = _log(run)
     assert [r["step"] for r in log] == list(range(1, 7))
     assert all(math.isfinite(r["loss"]) for r in log)
+
+
+# ---- the real model (riskmm.models.RiskMM, demo config) on the tiny set
+
+
+REAL = [
+    "train.steps_stage1=2",
+    "train.steps_stage2=2",
+    "train.batch_size=1",
+    "train.checkpoint_every=100",
+]
+
+
+def test_real_model_sigterm_then_resume_equals_the_uninterrupted_run(data, tmp_path):
+    import threading
+
+    from riskmm.train import Interrupted, train
+
+    cfg = load_config("demo", REAL)
+    full = tmp_path / "full"
+    train(cfg, full, data_dir=data, progress=False)
+
+    run = tmp_path / "run"
+
+    def stop_after_two_steps():
+        while not ((run / "log.jsonl").exists() and len(_log(run)) >= 2):
+            time.sleep(0.02)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    watcher = threading.Thread(target=stop_after_two_steps, daemon=True)
+    watcher.start()
+    with pytest.raises(Interrupted):
+        train(cfg, run, data_dir=data, progress=False)
+    watcher.join(timeout=10)
+    stopped = load_checkpoint(run / "checkpoints" / "last.pt")["step"]
+    assert 2 <= stopped < 4
+    train(cfg, run, data_dir=data, resume=True, progress=False)
+    assert _log(run) == _log(full)
+    assert {r["stage"] for r in _log(full)} == {1, 2} and "loss_plan" in _log(full)[-1]
+    a = load_checkpoint(full / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(run / "checkpoints" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_real_model_divergence_in_stage_2_exits_3(data, tmp_path, capsys):
+    # Stage 2 only: the diverged cost map reaches the MPC, which refuses NaN / inf weights.
+    run = tmp_path / "run"
+    args = build_parser().parse_args(
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(run),
+            "--no-progress",
+            "--set",
+            "train.steps_stage1=0",
+            "--set",
+            "train.steps_stage2=3",
+            "--set",
+            "train.batch_size=1",
+            "--set",
+            "train.lr=1e30",
+            "--set",
+            "train.grad_clip=null",
+        ]
+    )
+    assert run_cli(args) == EXIT_NON_FINITE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "non-finite" in err[0]
+    from riskmm.train import model_from_checkpoint
+
+    model, _, ck = model_from_checkpoint(run / "checkpoints" / "last.pt")
+    assert ck["step"] < 3

@@ -62,21 +62,26 @@ class DemoSettings:
 
 
 FULL = DemoSettings(
-    scenes=12,
-    duration_s=12.0,
-    warmup_s=6.0,
+    scenes=10,
+    duration_s=10.0,
+    warmup_s=5.0,
     beams=16,
     azimuths=512,
-    split=(0.67, 0.0, 0.33),
-    overrides=(),
+    split=(0.7, 0.0, 0.3),
+    overrides=(
+        "train.steps_stage1=120",
+        "train.steps_stage2=120",
+        "train.batch_size=1",
+        "train.checkpoint_every=60",
+    ),
     sweep={
         "pos_noise_std": (0.4, 1.0),
         "heading_noise_std": (0.4, 1.0),
         "delay_ms": (200.0, 500.0),
     },
-    sweep_models=("riskmm", "ego_only"),
+    sweep_models=("riskmm",),
     viz_samples=2,
-    eval_samples=None,
+    eval_samples=24,
 )
 QUICK = DemoSettings(
     scenes=3,
@@ -289,7 +294,8 @@ def run_demo(
 
     sw = sweep({k: models[k] for k in s.sweep_models}, make_source, base, grid=s.sweep)
     timing["sweep"] = time.perf_counter() - t
-    plot_sweep(sw, figures / "robustness.png")
+    # ego_only reads the ego alone, whose pose is never perturbed: its clean row is its curve.
+    plot_sweep(sw, figures / "robustness.png", references={"ego_only": rows["ego_only"]})
     figs["robustness"] = "figures/robustness.png"
     timing["total"] = time.perf_counter() - t_all
 
@@ -401,10 +407,11 @@ def _report_md(rep: dict, metrics, markdown_table) -> str:
         "",
         f"AP@0.5, AP@0.7, EPA, ADE and CR of {' and '.join(rep['sweep']['clean'])} as one "
         "perturbation grows at a time (x = 0 is the clean data): Gaussian position noise and "
-        "heading noise on the other agents' shared poses, and communication delay. ego_only (when "
-        "shown) does not use other agents, so its curves are flat; cooperative detection degrades "
-        "as poses get noisier, and the gap between the curves is what cooperation buys at that "
-        "noise level. Delay needs raw 10 Hz "
+        "heading noise on the other agents' shared poses, and communication delay. The dashed "
+        "line is ego_only on the clean data: it reads the ego's own LiDAR alone, which none of "
+        "these perturbations touch, so its value holds at every x. Cooperative detection "
+        "degrades as poses get noisier; where the solid curve falls below the dashed one, "
+        "cooperation no longer pays at that noise level. Delay needs raw 10 Hz "
         "frames; the demo set holds key frames only, so every delay selects the previous key "
         "frame (0.5 s).",
         "",

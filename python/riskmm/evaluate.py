@@ -316,9 +316,15 @@ def sweep(
     return out
 
 
-def plot_sweep(result: dict, path: str | os.PathLike, metrics: Sequence[str] = SWEEP_METRICS):
+def plot_sweep(
+    result: dict,
+    path: str | os.PathLike,
+    metrics: Sequence[str] = SWEEP_METRICS,
+    references: dict[str, dict] | None = None,
+):
     """Robustness curves (paper Fig. 5): one row per perturbation, one column per metric, one
-    line per model; x = 0 is the clean setting."""
+    line per model; x = 0 is the clean setting. ``references`` (name -> metrics) are drawn as
+    dashed horizontal lines (models the perturbations cannot affect, e.g. ego-only)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -337,6 +343,10 @@ def plot_sweep(result: dict, path: str | os.PathLike, metrics: Sequence[str] = S
                 ys = [result["clean"][n].get(metric), *(r.get(metric) for r in result[key][n])]
                 ys = [np.nan if y is None else y for y in ys]
                 ax.plot(xs, ys, marker="o", ms=3, label=n)
+            for n, vals in (references or {}).items():
+                y = vals.get(metric)
+                if y is not None and math.isfinite(y):
+                    ax.axhline(y, ls="--", lw=1, color="gray", label=f"{n} (clean)")
             ax.set_xlabel(SWEEP_LABELS.get(key, key), fontsize=8)
             ax.set_title(metric, fontsize=9)
             ax.tick_params(labelsize=7)

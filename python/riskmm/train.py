@@ -37,7 +37,8 @@ apply, e.g. to extend ``train.steps_stage2``), cuts ``log.jsonl`` back to the ch
 and purges later TensorBoard events, then continues: on the CPU the logged losses equal those of
 an uninterrupted run exactly.
 
-Stops: a non-finite loss or gradient norm (or non-finite parameters after a step) ends training
+Stops: a non-finite loss or gradient norm (or non-finite parameters after a step, or an op that
+refuses NaN / inf inputs inside the model, e.g. the MPC's cost weights) ends training
 with :class:`NonFiniteLoss` (the CLI prints one line and exits 3); ``last.pt`` is not overwritten,
 so it stays the last good one. SIGTERM (and SIGINT) finish the current step, write ``last.pt`` and
 end with :class:`Interrupted` (the CLI exits 143). Under torchrun the stop decision is agreed by
@@ -48,6 +49,11 @@ the CPU and nccl on GPUs. Every process builds the same model from the same seed
 also broadcast from rank 0), takes its share of each epoch, and after backward the gradients are
 averaged with one all-reduce of their concatenation (a parameter without a gradient on every
 process keeps none, as in single-process training), so the replicas stay identical.
+
+Determinism: seeds fix the initialisation, dropout and data order; on the CPU the loop also runs
+with ``torch.use_deterministic_algorithms(True, warn_only=True)`` (restored afterwards), without
+which accumulating index ops sum in a thread-dependent order and two runs drift apart by an ulp.
+Exact resume holds for single-process CPU runs; under torchrun only rank 0's RNG state is saved.
 
 Samples: with ``train.in_memory`` every sample is built once and batches are collated from the
 list (no DataLoader workers: on 2 cores, 2 torch threads plus workers collapse throughput);
@@ -527,6 +533,13 @@ def train(
     if exists(tc.num_threads):
         torch.set_num_threads(tc.num_threads)
 
+    # ---- determinism: on the CPU some accumulating index ops (scatter / index_put with
+    # accumulate) otherwise sum in a thread-dependent order, and runs drift by an ulp per step.
+    was_deterministic = torch.are_deterministic_algorithms_enabled()
+    was_warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    if dist.device.type == "cpu":
+        torch.use_deterministic_algorithms(True, warn_only=True)
+
     # ---- resume point, seeds, model
     ckpt = load_checkpoint(ckpt_dir / "last.pt") if resume else None
     torch.manual_seed(tc.seed)
@@ -653,8 +666,18 @@ def train(
             cursor += 1
 
             # forward, loss
-            outputs = model(batch, stage=stage)
-            losses = model.loss(outputs, batch)
+            try:
+                outputs = model(batch, stage=stage)
+                losses = model.loss(outputs, batch)
+            except ValueError as e:
+                # A diverged network hands NaN / inf to an op that checks its inputs (the MPC
+                # refuses a non-finite Q): that is the same stop as a non-finite loss.
+                if "NaN or inf" not in str(e):
+                    raise
+                raise NonFiniteLoss(
+                    f"non-finite values inside the model at step {step + 1} (stage {stage}): "
+                    f"{str(e).splitlines()[0][:120]}"
+                ) from None
             names = ["total", *sorted(k for k in losses if k != "total")]
             mpc_failures = mpc_failure_count(outputs)
             report = torch.stack([losses[k].detach().float().reshape(()) for k in names])
@@ -731,6 +754,7 @@ def train(
     finally:
         bar.close()
         log.close()
+        torch.use_deterministic_algorithms(was_deterministic, warn_only=was_warn_only)
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
     if dist.main and progress:
