@@ -5,7 +5,6 @@ import json
 
 import pytest
 
-from _standin import standin_factory
 from riskmm.evaluate import METRICS
 
 ROWS = ("riskmm", "ego_only", "cnn_planner", "constant_velocity", "gt_trajectory")
