@@ -572,6 +572,12 @@ def train(
     step, stage_idx, stage_step = 0, 0, 0
     epoch, cursor = 0, 0
     if exists(ckpt):
+        if ckpt["data_order"]["world"] != dist.world:
+            raise ValueError(
+                f"{ckpt_dir / 'last.pt'}: written by {ckpt['data_order']['world']} process(es), "
+                f"resumed with {dist.world}: the data order would change (resume with the same "
+                "--nproc_per_node)"
+            )
         step, stage_idx, stage_step = ckpt["step"], ckpt["stage_index"], ckpt["stage_step"]
         epoch, cursor = ckpt["data_order"]["epoch"], ckpt["data_order"]["batch"]
 
