@@ -347,6 +347,15 @@ def plot_sweep(
                 y = vals.get(metric)
                 if y is not None and math.isfinite(y):
                     ax.axhline(y, ls="--", lw=1, color="gray", label=f"{n} (clean)")
+            # Nearly flat curves: a readable band around them instead of a 1e-8 offset axis.
+            ys_all = [v for line in ax.get_lines() for v in line.get_ydata() if math.isfinite(v)]
+            if ys_all:
+                lo, hi = min(ys_all), max(ys_all)
+                mid = 0.5 * (lo + hi)
+                if hi - lo < 0.02 * abs(mid) + 1e-6:
+                    pad = max(0.05 * abs(mid), 0.01)
+                    ax.set_ylim(mid - pad, mid + pad)
+            ax.ticklabel_format(axis="y", useOffset=False)
             ax.set_xlabel(SWEEP_LABELS.get(key, key), fontsize=8)
             ax.set_title(metric, fontsize=9)
             ax.tick_params(labelsize=7)
