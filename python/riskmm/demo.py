@@ -203,10 +203,11 @@ def run_demo(
     from riskmm.data import V2XSampleDataset
     from riskmm.data.vector_map import DataError
     from riskmm.evaluate import METRICS, evaluate, json_safe, markdown_table, plot_sweep, sweep
-    from riskmm.train import SampleSource, build_model, load_split, train
+    from riskmm.train import SampleSource, build_model, load_split, setup_distributed, train
     from riskmm.viz import render
 
     model_factory = model_factory or build_model
+    dist = setup_distributed()  # one process; the GPU when there is one, else the CPU
     s = QUICK if quick else FULL
     out = Path(out)
     figures = out / "figures"
@@ -262,13 +263,16 @@ def run_demo(
             cfg,
             run,
             data=train_src,
+            dist=dist,
             model_factory=model_factory,
             progress=progress,
             init_state=init,
         )
         timing[f"train_{name}"] = time.perf_counter() - t
         t = time.perf_counter()
-        r = evaluate(res.model, test_src, cfg, progress=progress, desc=f"eval {name}")
+        r = evaluate(
+            res.model, test_src, cfg, device=dist.device, progress=progress, desc=f"eval {name}"
+        )
         timing[f"eval_{name}"] = time.perf_counter() - t
         rows[name] = r["metrics"]
         results[name] = r
@@ -292,7 +296,9 @@ def run_demo(
             Subset(V2XSampleDataset(out / "data", "test", c.data), keep), in_memory=False
         )
 
-    sw = sweep({k: models[k] for k in s.sweep_models}, make_source, base, grid=s.sweep)
+    sw = sweep(
+        {k: models[k] for k in s.sweep_models}, make_source, base, grid=s.sweep, device=dist.device
+    )
     timing["sweep"] = time.perf_counter() - t
     # ego_only reads the ego alone, whose pose is never perturbed: its clean row is its curve.
     plot_sweep(sw, figures / "robustness.png", references={"ego_only": rows["ego_only"]})

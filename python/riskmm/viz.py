@@ -28,7 +28,13 @@ import torch
 from torch import nn
 
 from riskmm.config import Config
-from riskmm.train import EXIT_BAD_INPUT, CheckpointError, build_model, model_from_checkpoint
+from riskmm.train import (
+    EXIT_BAD_INPUT,
+    CheckpointError,
+    build_model,
+    model_from_checkpoint,
+    to_device,
+)
 
 STATE_NAMES = ("s", "v", "l", "φ")
 CONTROL_NAMES = ("a", "δ")
@@ -202,9 +208,11 @@ def render(
     os.makedirs(out_dir, exist_ok=True)
     model.eval()
     paths = []
+    device = next(model.parameters()).device
     for batch in batches:
-        dets = model.detect(model(batch, stage=2))
-        interps = model.interpret(batch)
+        on_device = to_device(batch, device)
+        dets = model.detect(model(on_device, stage=2))
+        interps = model.interpret(on_device)
         for b, (det, it) in enumerate(zip(dets, interps, strict=True)):
             tag = f"{prefix}{batch['scenario'][b]}_{batch['timestamp'][b]}"
             p3 = os.path.join(out_dir, f"fig3_{tag}.png")
