@@ -68,11 +68,13 @@ FULL = DemoSettings(
     beams=16,
     azimuths=512,
     split=(0.7, 0.0, 0.3),
+    # Sized for ~20 minutes on the shared 2-core machine: 120 + 120 steps per model took 35
+    # minutes there (3-5 s per riskmm step at load ~5), so the full run uses 70 + 70.
     overrides=(
-        "train.steps_stage1=120",
-        "train.steps_stage2=120",
+        "train.steps_stage1=70",
+        "train.steps_stage2=70",
         "train.batch_size=1",
-        "train.checkpoint_every=60",
+        "train.checkpoint_every=35",
     ),
     sweep={
         "pos_noise_std": (0.4, 1.0),
