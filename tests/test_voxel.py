@@ -692,7 +692,8 @@ def _count_threads(n_workers, env, monkeypatch):
     "n_workers, env, expect",
     [
         (2, {"RAYON_NUM_THREADS": "4"}, 2),  # a worker gets its share: 4 cores / 2 workers
-        (3, {"RAYON_NUM_THREADS": "4"}, 1),  # never less than 1
+        (2, {"RAYON_NUM_THREADS": "3"}, 1),  # rounded down
+        (2, {"RAYON_NUM_THREADS": "1"}, 1),  # never less than 1
         (2, {"RAYON_NUM_THREADS": "4", "RISKMM_NUM_THREADS": "3"}, 3),  # explicit wins
     ],
 )
