@@ -68,19 +68,17 @@ FULL = DemoSettings(
     beams=16,
     azimuths=512,
     split=(0.7, 0.0, 0.3),
-    # Sized for ~20 minutes on the shared 2-core machine: 120 + 120 steps per model took 35
-    # minutes there (3-5 s per riskmm step at load ~5), so the full run uses 70 + 70.
+    # Sized for ~20 minutes on the shared 2-core machine: 120 + 120 steps per model took 39
+    # minutes there to the end of evaluation (3-6 s per step at load ~5; training 868 / 716 /
+    # 525 s for riskmm / ego_only / cnn_planner), and the six-point sweep over 13 more, so the
+    # full run uses 70 + 70 steps and one point per perturbation (not re-measured).
     overrides=(
         "train.steps_stage1=70",
         "train.steps_stage2=70",
         "train.batch_size=1",
         "train.checkpoint_every=35",
     ),
-    sweep={
-        "pos_noise_std": (0.4, 1.0),
-        "heading_noise_std": (0.4, 1.0),
-        "delay_ms": (200.0, 500.0),
-    },
+    sweep={"pos_noise_std": (1.0,), "heading_noise_std": (1.0,), "delay_ms": (500.0,)},
     sweep_models=("riskmm",),
     viz_samples=2,
     eval_samples=24,
