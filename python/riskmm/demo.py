@@ -70,7 +70,7 @@ FULL = DemoSettings(
     split=(0.7, 0.0, 0.3),
     # Sized for ~20 minutes on the shared 2-core machine: 120 + 120 steps per model took 39
     # minutes there to the end of evaluation (3-6 s per step at load ~5; training 868 / 716 /
-    # 525 s for riskmm / ego_only / cnn_planner), and the six-point sweep over 13 more, so the
+    # 525 s for riskmm / ego_only / cnn_planner), the six-point sweep 8 more (46 min in all), so the
     # full run uses 70 + 70 steps and one point per perturbation (not re-measured).
     overrides=(
         "train.steps_stage1=70",
