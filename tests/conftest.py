@@ -3,8 +3,13 @@ deadlines, so the suite is deterministic on a loaded 2-core machine."""
 
 import os
 
-import torch
-from hypothesis import HealthCheck, settings
+# The suite runs torch on one thread without OpenMP busy-waiting: on this 2-core machine torch's
+# spinning OpenMP threads starve the Rust ops' rayon threads and nested MKL LAPACK teams (the MPC's
+# torch twin) slowed single tests from seconds to many minutes. Must precede importing torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
 
 settings.register_profile(
     "ci",
@@ -16,3 +21,4 @@ settings.register_profile(
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 torch.manual_seed(0)
+torch.set_num_threads(1)

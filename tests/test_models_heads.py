@@ -281,7 +281,8 @@ def test_prediction_loss_on_positive_anchors():
     g = t.gt_index[b, a]
     centre = batch["gt_boxes"][b, g, None, :2]
     valid = batch["gt_future_valid"][b, g].float()
-    want = (((batch["gt_future"][b, g] - centre) ** 2).sum(-1) * valid).sum() / valid.sum()
+    dist = ((batch["gt_future"][b, g] - centre) ** 2).sum(-1).sqrt()
+    want = (dist * valid).sum() / valid.sum()
     assert got.item() == pytest.approx(want.item(), rel=1e-5)
     # Offsets that step along the GT future: zero loss.
     fut = batch["gt_future"][b, g]

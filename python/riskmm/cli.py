@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 
-import riskmm
+# Before torch is imported: OpenMP threads that busy-wait between parallel regions starve the Rust
+# ops' rayon threads on a small machine (a demo step went from 1.2 s to 6.1 s on 2 busy cores).
+# The user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import riskmm  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:

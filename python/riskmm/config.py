@@ -80,7 +80,7 @@ class ModelConfig:
     det_weight: float = 1.0
     box_weight: float = 2.0
     dir_weight: float = 0.2
-    pred_weight: float = 1.0
+    pred_weight: float = 0.25  # the L2 distance (m) is ~10x the detection terms untrained
     # Detections kept per class before rotated NMS (highest scores): bounds NMS on an untrained
     # head whose scores all pass score_threshold.
     pre_nms_top_k: int = 1000

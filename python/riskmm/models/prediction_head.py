@@ -92,8 +92,10 @@ class PredictionHead(nn.Module):
         batch: dict,
         targets: DetectionTargets | None = None,
     ) -> dict[str, torch.Tensor]:
-        """``pred``: mean squared L2 error (m²) of the accumulated trajectories of positive
-        anchors against their GT's ``gt_future`` over valid steps. ``det_out``: the detection
+        """``pred``: mean L2 distance (m) of the accumulated trajectories of positive anchors
+        to their GT's ``gt_future`` over valid steps (the paper's L2 loss; the distance rather
+        than its square keeps the term at the detection terms' scale: an untrained head is off
+        by tens of m² at 3 s, which drowned the detection gradient). ``det_out``: the detection
         head's forward output (its box residuals give the centres); ``targets``: precomputed
         ``DetectionHead.targets(batch)`` (recomputed when None)."""
         if targets is None:
@@ -116,7 +118,7 @@ class PredictionHead(nn.Module):
         g_idx = targets.gt_index[b_idx, a_idx]
         gt = batch["gt_future"].to(traj.device, traj.dtype)[b_idx, g_idx]  # [P, S, 2]
         valid = batch["gt_future_valid"].to(traj.device)[b_idx, g_idx].to(traj.dtype)  # [P, S]
-        err = ((traj - gt) ** 2).sum(-1) * valid
+        err = (((traj - gt) ** 2).sum(-1) + 1e-18).sqrt() * valid  # eps: finite grad at 0
         return {"pred": err.sum() / valid.sum().clamp(min=1)}
 
     @torch.no_grad()
