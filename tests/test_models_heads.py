@@ -290,7 +290,7 @@ def test_prediction_loss_on_positive_anchors():
     flat = torch.zeros(2, 6 * h * w, 12)
     flat[b, a] = steps.reshape(-1, 12)
     perfect = pred.loss(anchor_maps(flat, 6, h, w), det_out, batch, t)["pred"]
-    assert perfect.item() < 1e-8
+    assert perfect.item() < 1e-6  # m (float32 rounding of the accumulated steps)
 
 
 # --- occupancy and flow -------------------------------------------------------------------------
