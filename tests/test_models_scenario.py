@@ -25,14 +25,15 @@ from riskmm.models.pillars import split_clouds
 FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
 
 
-@pytest.fixture(autouse=True)
+@pytest.fixture(autouse=True, scope="module")
 def one_thread():
-    """Tiny tensors: thread hand-offs cost more than they save (and much more on a shared CI
-    machine), so these tests run torch on one thread."""
-    n = torch.get_num_threads()
+    """Tiny tensors: thread hand-offs cost more than they save (35 s vs 6 s for this module on
+    the shared 2-core machine), so these tests run torch on one thread. The count is not set back:
+    an explicit ``torch.set_num_threads(2)`` makes ``mpc_solve``'s torch backend stall on
+    test_mpc's T = 20 bounded problem (seen with torch 2.15; reported), and one thread is what
+    the small tests after this module want anyway."""
     torch.set_num_threads(1)
     yield
-    torch.set_num_threads(n)
 
 
 # A small scene: 32 x 16 m evaluation range, 0.8 m pillars, 1.6 m fusion grid (10 x 20 cells).
