@@ -8,6 +8,7 @@ import os
 # torch twin) slowed single tests from seconds to many minutes. Must precede importing torch.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import pytest  # noqa: E402
 import torch  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 
@@ -22,3 +23,11 @@ settings.register_profile(
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 torch.manual_seed(0)
 torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Every test starts on one torch thread, whatever an earlier test (the in-process demo, a
+    training run) set: with 2 threads the MPC's torch twin stalls in nested MKL LAPACK teams."""
+    torch.set_num_threads(1)
+    yield
