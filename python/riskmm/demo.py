@@ -68,15 +68,16 @@ FULL = DemoSettings(
     beams=16,
     azimuths=512,
     split=(0.7, 0.0, 0.3),
-    # Sized for ~20 minutes on the shared 2-core machine: 120 + 120 steps per model took 39
-    # minutes there to the end of evaluation (3-6 s per step at load ~5; training 868 / 716 /
-    # 525 s for riskmm / ego_only / cnn_planner), the six-point sweep 8 more (46 min in all), so the
-    # full run uses 70 + 70 steps and one point per perturbation (not re-measured).
+    # Steps: with the prediction loss as a distance (m), 300 stage-1 steps of batch 2 took 394 s
+    # here (1.3 s a step, machine loaded by other jobs; ~0.6-0.8 s quiet) and reached AP@0.5 0.12 /
+    # AP@0.3 0.25 on the test split; 120 + 120 steps of batch 1 under the old squared prediction
+    # loss had left AP at 0. 300 + 200 steps per model is what ~20 minutes allow on a quiet
+    # 2-core machine (cnn_planner reuses riskmm's stage 1); a loaded one takes longer.
     overrides=(
-        "train.steps_stage1=70",
-        "train.steps_stage2=70",
-        "train.batch_size=1",
-        "train.checkpoint_every=35",
+        "train.steps_stage1=300",
+        "train.steps_stage2=200",
+        "train.batch_size=2",
+        "train.checkpoint_every=100",
     ),
     sweep={"pos_noise_std": (1.0,), "heading_noise_std": (1.0,), "delay_ms": (500.0,)},
     sweep_models=("riskmm",),
