@@ -151,6 +151,33 @@ def _batch_torch(pts, vs, pr, mp, mv) -> Voxels:
     )
 
 
+def _first_appearance(pts: torch.Tensor, vs, pr):
+    """The torch twins' grid rule (spconv's): cell = floor((p − min) / size), points outside the
+    grid or non-finite dropped, voxels numbered by first appearance. Returns ``idx [K]`` (kept
+    points, input order), ``vid [K]`` (their voxel numbers) and ``coords [U, 3]`` int64 (z, y, x)
+    of the voxels in number order."""
+    gx, gy, gz = grid_size(vs, pr)
+    dev = pts.device
+    lo = torch.tensor(pr[:3], dtype=torch.float32, device=dev)
+    size = torch.tensor(vs, dtype=torch.float32, device=dev)
+    grid = torch.tensor([gx, gy, gz], dtype=torch.float32, device=dev)
+    cell = torch.floor((pts[:, :3] - lo) / size)  # [N, 3] (x, y, z)
+    inside = torch.isfinite(pts).all(1) & (cell >= 0).all(1) & (cell < grid).all(1)
+    idx = inside.nonzero().squeeze(1)
+    ci = cell[idx].long()
+    lin = (ci[:, 2] * gy + ci[:, 1]) * gx + ci[:, 0]
+    uniq, inv = torch.unique(lin, return_inverse=True)
+    u = uniq.numel()
+    first = torch.full((u,), idx.numel(), dtype=torch.long, device=dev)
+    first.scatter_reduce_(0, inv, torch.arange(idx.numel(), device=dev), reduce="amin")
+    order = torch.argsort(first)
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(u, device=dev)
+    cells = uniq[order]
+    coords = torch.stack([cells // (gx * gy), (cells // gx) % gy, cells % gx], dim=1)
+    return idx, rank[inv], coords
+
+
 def voxelize_torch(
     points: torch.Tensor,
     *,
@@ -164,26 +191,9 @@ def voxelize_torch(
     vs, pr = _config(voxel_size, pc_range)
     mp = positive_int(max_points, "max_points")
     mv = positive_int(max_voxels, "max_voxels")
-    gx, gy, gz = grid_size(vs, pr)
     dev, n_feat = pts.device, pts.shape[1]
-    lo = torch.tensor(pr[:3], dtype=torch.float32, device=dev)
-    size = torch.tensor(vs, dtype=torch.float32, device=dev)
-    grid = torch.tensor([gx, gy, gz], dtype=torch.float32, device=dev)
-
-    cell = torch.floor((pts[:, :3] - lo) / size)  # [N, 3] (x, y, z)
-    inside = torch.isfinite(pts).all(1) & (cell >= 0).all(1) & (cell < grid).all(1)
-    idx = inside.nonzero().squeeze(1)  # kept points, input order
-    ci = cell[idx].long()
-    lin = (ci[:, 2] * gy + ci[:, 1]) * gx + ci[:, 0]
-    uniq, inv = torch.unique(lin, return_inverse=True)
-    u = uniq.numel()
-    # Voxel number = rank of the cell's first appearance.
-    first = torch.full((u,), idx.numel(), dtype=torch.long, device=dev)
-    first.scatter_reduce_(0, inv, torch.arange(idx.numel(), device=dev), reduce="amin")
-    order = torch.argsort(first)
-    rank = torch.empty_like(order)
-    rank[order] = torch.arange(u, device=dev)
-    vid = rank[inv]
+    idx, vid, coords = _first_appearance(pts, vs, pr)
+    u = coords.shape[0]
     # Slot = position among the voxel's points in input order (stable sort keeps that order).
     sorted_vid, perm = torch.sort(vid, stable=True)
     counts = torch.bincount(vid, minlength=u)
@@ -201,8 +211,7 @@ def voxelize_torch(
     except RuntimeError as e:  # torch's allocation failure (torch.OutOfMemoryError on GPUs)
         raise MemoryError(f"voxels: cannot allocate [{m}, {mp}, {n_feat}] float32: {e}") from e
     voxels[vid[keep], slot[keep]] = pts[idx[keep]]
-    cells = uniq[order[:m]]
-    coords = torch.stack([cells // (gx * gy), (cells // gx) % gy, cells % gx], dim=1)
+    coords = coords[:m]
     num_points = counts[:m].clamp(max=mp)  # counts is indexed by voxel number
     return voxels, coords.to(torch.int32), num_points.to(torch.int32)
 
@@ -373,29 +382,9 @@ def voxelize_dynamic_torch(
     """Pure-torch twin of :func:`voxelize_dynamic` (any device, vectorised, same result)."""
     pts = _check_points(points).detach()
     vs, pr = _config(voxel_size, pc_range)
-    gx, gy, gz = grid_size(vs, pr)
-    dev = pts.device
-    lo = torch.tensor(pr[:3], dtype=torch.float32, device=dev)
-    size = torch.tensor(vs, dtype=torch.float32, device=dev)
-    grid = torch.tensor([gx, gy, gz], dtype=torch.float32, device=dev)
-
-    cell = torch.floor((pts[:, :3] - lo) / size)  # [N, 3] (x, y, z)
-    inside = torch.isfinite(pts).all(1) & (cell >= 0).all(1) & (cell < grid).all(1)
-    idx = inside.nonzero().squeeze(1)  # kept points, input order
-    ci = cell[idx].long()
-    lin = (ci[:, 2] * gy + ci[:, 1]) * gx + ci[:, 0]
-    uniq, inv = torch.unique(lin, return_inverse=True)
-    u = uniq.numel()
-    # Voxel number = rank of the cell's first appearance.
-    first = torch.full((u,), idx.numel(), dtype=torch.long, device=dev)
-    first.scatter_reduce_(0, inv, torch.arange(idx.numel(), device=dev), reduce="amin")
-    order = torch.argsort(first)
-    rank = torch.empty_like(order)
-    rank[order] = torch.arange(u, device=dev)
-    point_voxel = torch.full((pts.shape[0],), -1, dtype=torch.int64, device=dev)
-    point_voxel[idx] = rank[inv]
-    cells = uniq[order]
-    coords = torch.stack([cells // (gx * gy), (cells // gx) % gy, cells % gx], dim=1)
+    idx, vid, coords = _first_appearance(pts, vs, pr)
+    point_voxel = torch.full((pts.shape[0],), -1, dtype=torch.int64, device=pts.device)
+    point_voxel[idx] = vid
     return coords.to(torch.int32), point_voxel
 
 
