@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import riskmm
 from _standin import standin_factory
 from _tiny_data import tiny_synth
 from riskmm.cli import build_parser
@@ -150,7 +151,7 @@ def test_bad_checkpoint_from_the_shell_has_no_traceback(data, checkpoint, tmp_pa
     env = {
         **os.environ,
         "PYTHONPATH": os.pathsep.join(
-            [str(HERE.parent / "python"), os.environ.get("PYTHONPATH", "")]
+            [str(Path(riskmm.__file__).resolve().parent.parent), os.environ.get("PYTHONPATH", "")]
         ),
     }
     p = subprocess.run(

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import riskmm
 from _standin import standin_factory
 from _tiny_data import tiny_synth
 from riskmm.cli import build_parser
@@ -31,11 +32,14 @@ from riskmm.train import (
 )
 
 HERE = Path(__file__).parent
+RISKMM_ROOT = str(Path(riskmm.__file__).resolve().parent.parent)
 CLI = [sys.executable, str(HERE / "_riskmm_standin_cli.py")]
 ENV = {
     **os.environ,
     "OMP_NUM_THREADS": "1",
-    "PYTHONPATH": os.pathsep.join([str(HERE.parent / "python"), os.environ.get("PYTHONPATH", "")]),
+    # Subprocesses import the riskmm this process imported (installed, or the checkout's python/
+    # with its in-place extension), never a checkout without the compiled extension.
+    "PYTHONPATH": os.pathsep.join([RISKMM_ROOT, os.environ.get("PYTHONPATH", "")]),
 }
 STEPS = [
     "--set",
