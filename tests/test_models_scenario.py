@@ -445,3 +445,42 @@ def test_pillars_and_warp_put_every_agents_points_on_the_gt_boxes():
     assert (warped.sum((1, 2)) > 20).all()
     assert (on_box > 0.99).all(), on_box
     assert (off_box[1:] < 0.2).all(), off_box
+
+
+def test_stage_one_overfits_two_generator_samples(tmp_path_factory):
+    """Issue 9's overfit check on two samples of ``riskmm synth`` scenes (ray-cast LiDAR of 4
+    agents, the real reader and collate): 60 stage-1 steps cut the detection loss (focal + box)
+    more than 5x and reach AP@0.5 >= 0.9 on them in eval mode (measured here: 26x and 0.91 after
+    40 steps, 367x and 0.94 after 150)."""
+    from _tiny_data import tiny_synth
+    from riskmm.data import V2XSampleDataset, collate
+    from riskmm.metrics import average_precision
+
+    torch.manual_seed(0)
+    cfg = load_config("demo")
+    ds = V2XSampleDataset(tiny_synth(tmp_path_factory), "train", cfg.data)
+    batch = collate([ds[0], ds[len(ds) // 2]])
+    assert int(batch["gt_mask"].sum()) >= 10
+    model = RiskMM(cfg.model, cfg.data)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=0.01)
+
+    def det_loss(losses):
+        return float(losses["det_cls"] + losses["det_box"])
+
+    first = None
+    for _ in range(60):
+        losses = model.loss(model(batch, stage=1), batch)
+        first = first if first is not None else det_loss(losses)
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        out = model(batch, stage=1)
+        last = det_loss(model.loss(out, batch))
+        dets = model.detect(out)
+    bev = [0, 1, 3, 4, 6]
+    pred = [d["boxes"][:, bev] for d in dets]
+    gt = [batch["gt_boxes"][b][batch["gt_mask"][b]][:, bev] for b in range(2)]
+    assert first / last > 5
+    assert average_precision(pred, [d["scores"] for d in dets], gt, 0.5) >= 0.9
