@@ -62,7 +62,10 @@ class DemoSettings:
 
 
 FULL = DemoSettings(
-    scenes=10,
+    # 10 scenes (7 for training) overfit: riskmm's planner beat constant velocity on the train
+    # split (ADE 1.18 vs 1.99 m) but not on the test split (3.05 vs 2.59 m). More scenes cost
+    # little here (synthesis ~2.5 s and sample building ~0.6 s per scene; the steps are fixed).
+    scenes=30,
     duration_s=10.0,
     warmup_s=5.0,
     beams=16,
