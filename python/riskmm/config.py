@@ -197,18 +197,16 @@ class TrainConfig:
     grad_clip: float | None = 10.0  # max gradient norm; None disables
     seed: int = 0
     checkpoint_every: int = 100  # steps
-    log_every: int = 1
     num_threads: int | None = None  # torch threads (None: torch's default)
     num_workers: int = 0  # DataLoader workers; 0 with samples in memory (in_memory)
     in_memory: bool = False  # build every sample once and train from memory
-    eval_every: int | None = None
 
     def __post_init__(self):
         for name in ("steps_stage1", "steps_stage2", "warmup_steps", "num_workers", "seed"):
             _check_int(name, getattr(self, name), 0)
-        for name in ("batch_size", "checkpoint_every", "log_every"):
+        for name in ("batch_size", "checkpoint_every"):
             _check_int(name, getattr(self, name), 1)
-        for name in ("epochs_stage1", "epochs_stage2", "num_threads", "eval_every"):
+        for name in ("epochs_stage1", "epochs_stage2", "num_threads"):
             if getattr(self, name) is not None:
                 _check_int(name, getattr(self, name), 1)
         _check_real("lr", self.lr, 0.0, strict=True)
