@@ -769,8 +769,9 @@ mod tests {
         }
     }
 
-    /// Small deterministic generator (xorshift) so the tests need no extra crate.
-    fn cloud(n: usize, f: usize, seed: u64) -> Vec<f32> {
+    /// Small deterministic generator (xorshift) so the tests need no extra crate (also used by
+    /// the dynamic voxeliser's tests).
+    pub(super) fn cloud(n: usize, f: usize, seed: u64) -> Vec<f32> {
         let mut s = seed | 1;
         let mut next = move || {
             s ^= s << 13;

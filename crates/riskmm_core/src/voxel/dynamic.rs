@@ -405,6 +405,7 @@ pub fn point_features_dynamic(
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::cloud;
     use super::super::{pillar_point_features, voxelize, voxelize_batch};
     use super::*;
 
@@ -432,24 +433,6 @@ mod tests {
             pv.push(v);
         }
         (coords, pv)
-    }
-
-    fn cloud(n: usize, f: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed | 1;
-        let mut next = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f32 / (1u64 << 53) as f32
-        };
-        (0..n * f)
-            .map(|i| match i % f {
-                0 => next() * 24.0 - 12.0,
-                1 => next() * 16.0 - 8.0,
-                2 => next() * 5.0 - 3.5,
-                _ => next(),
-            })
-            .collect()
     }
 
     fn cfg() -> VoxelConfig {
