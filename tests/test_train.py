@@ -198,6 +198,9 @@ def test_two_process_gloo_training_keeps_the_replicas_identical(data, tmp_path):
         "-m",
         "torch.distributed.run",
         "--standalone",
+        # One host: every connection on loopback, so the job never depends on the machine's host
+        # name resolving (it does not in every sandbox; c10d then retries the store for minutes).
+        "--local-addr=127.0.0.1",
         "--nproc_per_node=2",
         str(HERE / "_riskmm_standin_cli.py"),
         "--save-params",
@@ -213,11 +216,17 @@ def test_two_process_gloo_training_keeps_the_replicas_identical(data, tmp_path):
         "--set",
         "train.steps_stage2=3",
     ]
-    subprocess.run(cmd, env=ENV, check=True, timeout=300, capture_output=True)
+    # (gloo itself goes on loopback by riskmm.train's one-host rule: GLOO_SOCKET_IFNAME unset here)
+    env = {k: v for k, v in ENV.items() if k != "GLOO_SOCKET_IFNAME"}
+    p = subprocess.run(cmd, env=env, timeout=300, capture_output=True, text=True)
+    tail = f"{p.stdout[-2000:]}\n{p.stderr[-6000:]}"
+    assert p.returncode == 0, f"torchrun exit {p.returncode}:\n{tail}"
     p0, p1 = (torch.load(f"{prefix}{r}.pt") for r in (0, 1))
     assert all(torch.equal(p0[k], p1[k]) for k in p0)
-    start = standin_factory(load_config("demo"))  # and training did move them
-    torch.manual_seed(0)
+    cfg = load_config("demo")
+    torch.manual_seed(cfg.train.seed)  # the initial parameters, as train() makes them
+    start = standin_factory(cfg)
+    assert set(start.state_dict()) == set(p0)
     assert not all(torch.equal(p0[k], v) for k, v in start.state_dict().items())
     log = _log(run)
     assert [r["step"] for r in log] == list(range(1, 7))

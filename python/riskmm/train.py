@@ -241,6 +241,24 @@ class Dist:
         return self.world > 1
 
 
+def _gloo_on_loopback_for_one_host(world: int) -> None:
+    """A gloo job whose processes all run on this host (``LOCAL_WORLD_SIZE == WORLD_SIZE``, as
+    under ``torchrun --standalone``) talks over the loopback interface unless the user chose one
+    with ``GLOO_SOCKET_IFNAME``: gloo otherwise binds to what the host name resolves to, which in
+    some containers is an address other processes cannot reach."""
+    if "GLOO_SOCKET_IFNAME" in os.environ or int(os.environ.get("LOCAL_WORLD_SIZE", "0")) != world:
+        return
+    import socket
+
+    try:
+        names = [name for _, name in socket.if_nameindex()]
+    except OSError:
+        return
+    loop = next((n for n in names if n in ("lo", "lo0")), None)
+    if loop is not None:
+        os.environ["GLOO_SOCKET_IFNAME"] = loop
+
+
 def setup_distributed(device: str | None = None) -> Dist:
     """Joins the torchrun job given by ``WORLD_SIZE`` / ``RANK`` / ``LOCAL_RANK`` (gloo on the
     CPU, nccl on GPUs), or returns a single-process :class:`Dist`."""
@@ -258,6 +276,8 @@ def setup_distributed(device: str | None = None) -> Dist:
         if dev.type == "cuda":
             torch.cuda.set_device(dev)
         if not td.is_initialized():
+            if dev.type == "cpu":
+                _gloo_on_loopback_for_one_host(world)
             td.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     return Dist(rank, world, local, dev)
 
