@@ -99,7 +99,52 @@ class StageClock:
         return out
 
 
-def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> dict:
+class MPCClock:
+    """Wall time of ``ops.mpc_solve`` inside the planner, forward and backward: the forward call
+    itself; the backward from the moment a gradient reaches the solver's outputs to the moment
+    the last of its weight inputs (Q, R, g, h) has its gradient (tensor hooks)."""
+
+    def __init__(self):
+        import riskmm.models.planner as planner_module
+
+        self.fwd = 0.0
+        self.bwd_start: float | None = None
+        self.bwd_end: float | None = None
+        inner = planner_module.mpc_solve
+
+        def timed(x0, q, r, g, h, *args, **kwargs):
+            t0 = time.perf_counter()
+            out = inner(x0, q, r, g, h, *args, **kwargs)
+            self.fwd += time.perf_counter() - t0
+            for t in out[:2]:
+                if t.requires_grad:
+                    t.register_hook(self._start)
+            for t in (q, r, g, h):
+                if t.requires_grad:
+                    t.register_hook(self._end)
+            return out
+
+        planner_module.mpc_solve = timed
+
+    def _start(self, grad):
+        now = time.perf_counter()
+        self.bwd_start = now if self.bwd_start is None else min(self.bwd_start, now)
+
+    def _end(self, grad):
+        now = time.perf_counter()
+        self.bwd_end = now if self.bwd_end is None else max(self.bwd_end, now)
+
+    def reset(self):
+        self.fwd, self.bwd_start, self.bwd_end = 0.0, None, None
+
+    def total(self) -> float:
+        bwd = 0.0
+        if self.bwd_start is not None and self.bwd_end is not None:
+            bwd = max(self.bwd_end - self.bwd_start, 0.0)
+        return self.fwd + bwd
+
+
+def run_one(name: str, threads: int, repeat: int, agents: int, points: int, stage: int = 1) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     cfg = load_config(name)
@@ -117,9 +162,10 @@ def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> d
     params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=0.01)
     clock = StageClock(model)
+    mpc = MPCClock() if stage == 2 else None
 
     def step():
-        out = model(batch, stage=1)
+        out = model(batch, stage=stage)
         t_loss = time.perf_counter()
         total = model.loss(out, batch)["total"]
         opt.zero_grad(set_to_none=True)
@@ -130,13 +176,17 @@ def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> d
         return t_loss, t_bwd, t_end
 
     step()  # warm-up (allocator, oneDNN primitives)
-    times, cpu, shares = [], [], []
+    times, cpu, shares, mpc_times = [], [], [], []
     for _ in range(repeat):
         clock.reset()
+        if mpc is not None:
+            mpc.reset()
         c0, t0 = time.process_time(), time.perf_counter()
         t_loss, t_bwd, t_end = step()
         t1 = time.perf_counter()
         times.append(t1 - t0)
+        if mpc is not None:
+            mpc_times.append(mpc.total())
         cpu.append(time.process_time() - c0)
         bwd = clock.backward_times(t_bwd, t_end)
         fwd = clock.fwd
@@ -149,7 +199,12 @@ def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> d
     mid = shares[times.index(sorted(times)[len(times) // 2])]
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     passive = os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE"
+    mid_i = times.index(sorted(times)[len(times) // 2])
     return {
+        "stage": stage,
+        "vehicles": int(batch["veh_mask"].sum()),
+        "mpc_median_s": statistics.median(mpc_times) if mpc_times else None,
+        "mpc_share": mpc_times[mid_i] / times[mid_i] if mpc_times else None,
         "config": name,
         "threads": f"{threads} (OMP passive)" if passive else str(threads),
         "params": params,
@@ -167,7 +222,25 @@ def run_one(name: str, threads: int, repeat: int, agents: int, points: int) -> d
     }
 
 
+def _stage2_table(rows: list[dict]) -> str:
+    lines = [
+        "| config | threads | vehicles (ΣV) | step median (min) | CPU time per step "
+        "| MPC fwd + bwd (median) | MPC share of the median step | peak RSS |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['config']} | {r['threads']} | {r['vehicles']} | {r['step_median_s']:.2f} s "
+            f"({r['step_min_s']:.2f} s, {r['steps']} steps) | {r['cpu_median_s']:.2f} s | "
+            f"{1e3 * r['mpc_median_s']:.1f} ms | {100 * r['mpc_share']:.1f} % | "
+            f"{r['peak_rss_mib']:.0f} MiB |"
+        )
+    return "\n".join(lines)
+
+
 def _table(rows: list[dict]) -> str:
+    if rows and rows[0].get("stage") == 2:
+        return _stage2_table(rows)
     lines = [
         "| config | threads | parameters | clouds (points) | step median (min) | CPU time per step "
         "| peak RSS |",
@@ -198,33 +271,37 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--agents", type=int, default=4)
     ap.add_argument("--points", type=int, default=7000, help="points per cloud")
+    ap.add_argument("--stage", type=int, choices=(1, 2), default=1, help="with --config")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
     if args.config:
-        r = run_one(args.config, args.threads, args.repeat, args.agents, args.points)
+        r = run_one(args.config, args.threads, args.repeat, args.agents, args.points, args.stage)
         print(json.dumps(r) if args.json else _table([r]))
         return
-    rows = []
+    rows, rows2 = [], []
     # The budget is for 2 threads; 1 thread's CPU time per step is the load-robust figure.
     # OMP_WAIT_POLICY=PASSIVE: idle OpenMP threads sleep instead of spinning (set before torch
     # loads OpenMP, so per process); on a loaded machine that is what keeps two threads useful.
-    for name, threads, repeat, passive in (
-        ("demo", args.threads, args.repeat, False),
-        ("demo", args.threads, args.repeat, True),
-        ("demo", 1, args.repeat, False),
-        ("paper", 1, 1, False),  # one step (a minute on a CPU); one thread: load-robust
+    for stage, name, threads, repeat, passive in (
+        (1, "demo", args.threads, args.repeat, False),
+        (1, "demo", args.threads, args.repeat, True),
+        (1, "demo", 1, args.repeat, False),
+        (1, "paper", 1, 1, False),  # one step (a minute on a CPU); one thread: load-robust
+        (2, "demo", args.threads, args.repeat, False),
+        (2, "demo", args.threads, args.repeat, True),
+        (2, "demo", 1, args.repeat, False),
     ):
         cmd = [sys.executable, __file__, "--config", name, "--json", "--threads",
                str(threads), "--repeat", str(repeat), "--agents", str(args.agents),
-               "--points", str(args.points)]  # fmt: skip
+               "--points", str(args.points), "--stage", str(stage)]  # fmt: skip
         env = dict(os.environ)
         if passive:
             env["OMP_WAIT_POLICY"] = "PASSIVE"
         out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
-        rows.append(json.loads(out.strip().splitlines()[-1]))
-        print(_table(rows[-1:]), flush=True)
-    loads = ", ".join(f"{r['load']:.1f}" for r in rows)
+        (rows if stage == 1 else rows2).append(json.loads(out.strip().splitlines()[-1]))
+        print(_table((rows if stage == 1 else rows2)[-1:]), flush=True)
+    loads = ", ".join(f"{r['load']:.1f}" for r in rows + rows2)
     body = (
         "## model: RiskMM stage-1 step (forward + backward + AdamW), batch of 2\n\n"
         f"Machine: {machine()}; load average during the runs {loads} "
@@ -237,7 +314,13 @@ def main() -> None:
         "take about CPU / 1.6 (observed during the demo tuning: a 0.58 s CPU step ran in 0.37 s "
         "on two threads in a quiet moment). With `OMP_WAIT_POLICY=PASSIVE` (idle threads sleep "
         "instead of spinning) two threads stay useful under load: set it for training on a "
-        "shared machine.\n\n" + _table(rows)
+        "shared machine.\n\nBudget (issue 9): one stage-1 step of `demo` on a batch of 2 "
+        "≤ 0.6 s median with two threads.\n\n" + _table(rows) + "\n\n"
+        "### Stage 2: the whole pipeline (scenario awareness, occupancy and flow, risk map, cost "
+        "map, MPC planner), forward + backward + AdamW, batch of 2\n\n"
+        "Budget (issue 10): ≤ 0.9 s median on `demo`; the MPC must not dominate. The MPC time is "
+        "`ops.mpc_solve`'s forward call plus its backward (from the gradient reaching its outputs "
+        "to the last of Q, R, g, h receiving its gradient; tensor hooks).\n\n" + _table(rows2)
     )
     if not args.no_write:
         write_section("model", body)
