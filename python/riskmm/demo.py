@@ -85,7 +85,9 @@ FULL = DemoSettings(
     sweep={"pos_noise_std": (1.0,), "heading_noise_std": (1.0,), "delay_ms": (500.0,)},
     sweep_models=("riskmm",),
     viz_samples=2,
-    eval_samples=24,
+    # The whole test split (126 samples from 9 scenes): 24 evenly spaced samples cost ~2 minutes
+    # less but left AP differences of a few hundredths between the rows inside the noise.
+    eval_samples=None,
 )
 QUICK = DemoSettings(
     scenes=3,
