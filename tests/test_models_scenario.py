@@ -21,6 +21,7 @@ from riskmm.models import (
     warp_to_ego,
 )
 from riskmm.models.pillars import split_clouds
+from riskmm.models.warp import project_points_to_ego
 
 FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
 
@@ -343,7 +344,12 @@ def test_riskmm_stage_two_outputs_loss_detect_interpret(planner):
 
 @pytest.mark.parametrize(
     "override",
-    ["model.use_map=false", "model.risk_queries=detections", "model.temporal_downsample=2"],
+    [
+        "model.use_map=false",
+        "model.risk_queries=detections",
+        "model.temporal_downsample=2",
+        "model.project_first=true",
+    ],
 )
 def test_riskmm_variants_run_in_eval(override):
     cfg = tiny_config(override)
@@ -484,3 +490,46 @@ def test_stage_one_overfits_two_generator_samples(tmp_path_factory):
     gt = [batch["gt_boxes"][b][batch["gt_mask"][b]][:, bev] for b in range(2)]
     assert first / last > 5
     assert average_precision(pred, [d["scores"] for d in dets], gt, 0.5) >= 0.9
+
+
+def test_project_points_to_ego_equals_a_loop_over_points():
+    cfg = load_config("demo").data
+    batch = toy_batch(cfg, batch_size=2, agents=3, boxes=3, points_per_box=10, ground_points=20)
+    pts, cloud, tf = batch["points"], batch["point_cloud"], batch["agent_to_ego"].double()
+    out = project_points_to_ego(pts, cloud, batch["agent_to_ego"], cfg.history)
+    a_per_b = tf.shape[1]
+    for i in range(0, pts.shape[0], 7):
+        agent = int(cloud[i]) // cfg.history
+        m = tf[agent // a_per_b, agent % a_per_b]
+        p = m @ torch.cat([pts[i, :3].double(), torch.ones(1, dtype=torch.float64)])
+        torch.testing.assert_close(out[i, :3].double(), p[:3], atol=1e-4, rtol=0)
+        assert torch.equal(out[i, 3:], pts[i, 3:])
+    with pytest.raises(ValueError, match="point_cloud"):
+        project_points_to_ego(pts, cloud[:-1], batch["agent_to_ego"], cfg.history)
+    with pytest.raises(ValueError, match="point_cloud"):
+        project_points_to_ego(pts, cloud + 10**6, batch["agent_to_ego"], cfg.history)
+
+
+def test_project_first_puts_every_agents_points_on_the_gt_boxes():
+    """model.project_first: each agent's cloud moved into the ego frame before the pillars lands
+    on the GT boxes' cells without any warp (and would not unprojected)."""
+    import torch.nn.functional as F
+
+    cfg = load_config("demo").data
+    batch = toy_batch(cfg, batch_size=1, agents=3, boxes=6, points_per_box=200, ground_points=0)
+    th = cfg.history
+    keep = batch["points"][:, 2] > -1.75  # box sides only (the ground is at -1.8 m)
+    pts, cloud = batch["points"][keep], batch["point_cloud"][keep]
+    pts = project_points_to_ego(pts, cloud, batch["agent_to_ego"], th)
+    vfe = PillarVFE(1, voxel_size=cfg.voxel_size, pc_range=cfg.pc_range)
+    current = torch.zeros(3 * th, dtype=torch.bool)
+    current[::th] = True
+    with torch.no_grad():
+        vfe.linear.weight.fill_(0.0)
+        vfe.norm.bias.fill_(1.0)
+        canvas, _ = vfe.eval()(pts, cloud, current)
+    hits = F.max_pool2d(canvas, 2)[:, 0]  # [3, H, W] on the ego grid
+    near_box = F.max_pool2d(batch["occupancy"][:, :1], 3, stride=1, padding=1)[0, 0] > 0
+    on_box = (hits * near_box).sum((1, 2)) / hits.sum((1, 2))
+    assert (hits.sum((1, 2)) > 20).all()
+    assert (on_box > 0.99).all(), on_box  # within one cell: no bilinear resampling on the way

@@ -56,6 +56,11 @@ class ModelConfig:
     compression_ratio: int = 2  # r: C -> C/r channels on the wire
     share_dtype: str = "float16"  # bits are counted at this dtype of the compressed tensor
     fusion: str = "riskmm"  # one of FUSION_KINDS
+    # OpenCOOD's ``proj_first``: move every agent's points into the ego frame (its shared pose)
+    # before the pillars, so every agent's BEV features are computed on the ego grid and the warp
+    # is the identity; false: each agent encodes in its own frame and the features are warped
+    # (bilinear resampling, which blurs them by up to a cell).
+    project_first: bool = False
     fusion_heads: int = 4
     use_map: bool = True
     map_channels: int = 64

@@ -7,6 +7,11 @@ Scenario awareness (Sec. III-A), per sample in the ego frame at t:
       ──warp_to_ego──▶ [B, A, C, H, W] ──fusion──▶ F_s [B, C, H, W] ──map_encoder──▶ F_p
       ──detection_head / prediction_head──▶ boxes and trajectories (the auxiliary tasks)
 
+With ``model.project_first`` (OpenCOOD's ``proj_first``) the points are moved into the ego frame
+by ``agent_to_ego`` before the pillars (``project_points_to_ego``), every agent's features are
+computed on the ego grid and the warp is skipped; pose noise then reaches the model through the
+projected points instead of the warp.
+
 Risk recognition and planning (Sec. III-B/C, stage 2 only):
 
     F_p ──occupancy_head──▶ O [B, T, H, W], F_p' ──flow_head──▶ flow [B, T−1, H, W, 2]
@@ -48,7 +53,7 @@ from riskmm.models.planner import MPCPlanner, planning_loss
 from riskmm.models.prediction_head import PredictionHead
 from riskmm.models.risk_map import RiskMap
 from riskmm.models.temporal_fusion import TemporalFusion
-from riskmm.models.warp import warp_to_ego
+from riskmm.models.warp import project_points_to_ego, warp_to_ego
 
 QUERY_SNAP = 2.0  # m: a detection this close to a vehicle stands in for it as a risk query
 
@@ -162,14 +167,20 @@ class RiskMM(nn.Module):
         c, (h, w) = self.config.channels, self.grid.shape
         # LiDAR feature extraction, per agent and history frame (active clouds only).
         active = (agent_mask[..., None] & hist_valid).reshape(-1)  # [B·A·T_h]
-        canvas, clouds = self.pillars(batch["points"], batch["point_cloud"], active)
+        points = batch["points"]
+        if self.config.project_first:
+            points = project_points_to_ego(points, batch["point_cloud"], batch["agent_to_ego"], t)
+        canvas, clouds = self.pillars(points, batch["point_cloud"], active)
         f = self.backbone(canvas).permute(0, 2, 3, 1)  # [n_active, H, W, C] (channels_last)
         f_l = f.new_zeros(b * a * t, h, w, c).index_copy(0, clouds, f)
         f_l = f_l.view(b, a, t, h, w, c).permute(0, 1, 2, 5, 3, 4)  # [B, A, T_h, C, H, W]
         # Temporal fusion (Eq. 1), compression and sharing, warp, multi-agent fusion (Eq. 2).
         f_t = self.temporal_fusion(f_l, hist_valid, time_offset, agent_mask)  # [B, A, C, H, W]
         shared, bits = self.compression(f_t, agent_mask)
-        warped = warp_to_ego(shared, batch["agent_to_ego"], self.grid)
+        if self.config.project_first:
+            warped = shared  # already on the ego grid
+        else:
+            warped = warp_to_ego(shared, batch["agent_to_ego"], self.grid)
         f_s = self.fusion(warped, agent_mask, batch["agent_is_cav"].bool(), time_offset[..., 0])
         # Map feature extraction.
         f_p = f_s

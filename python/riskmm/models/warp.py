@@ -55,3 +55,32 @@ def warp_to_ego(features: torch.Tensor, agent_to_ego: torch.Tensor, grid: BevGri
     sample_at = F.affine_grid(theta, [b * a, c, h, w], align_corners=False)
     out = F.grid_sample(flat, sample_at, mode="bilinear", padding_mode="zeros", align_corners=False)
     return out.view(b, a, c, h, w)
+
+
+def project_points_to_ego(
+    points: torch.Tensor, point_cloud: torch.Tensor, agent_to_ego: torch.Tensor, history: int
+) -> torch.Tensor:
+    """The point-level alternative to :func:`warp_to_ego` (``model.project_first``, OpenCOOD's
+    ``proj_first``): every point moved from its agent's frame into the ego frame.
+
+    Args:
+        points: ``[N, F]`` (x, y, z, …) in each cloud's agent frame; columns past 3 are kept.
+        point_cloud: ``[N]`` int64 cloud of each point, ``(b·A + a)·T_h + k`` (collate's layout).
+        agent_to_ego: ``[B, A, 4, 4]`` agent frame → ego frame.
+        history: T_h, the frames per agent.
+
+    Returns ``[N, F]``: ``x' = R x + t`` of the point's agent a in sample b.
+    """
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points: expected [N, F >= 3], got {tuple(points.shape)}")
+    if point_cloud.shape != points.shape[:1]:
+        raise ValueError(
+            f"point_cloud: expected [{points.shape[0]}], got {tuple(point_cloud.shape)}"
+        )
+    tf = agent_to_ego.reshape(-1, 4, 4).to(points.dtype)
+    agent = torch.div(point_cloud, history, rounding_mode="floor")
+    if agent.numel() and (int(agent.min()) < 0 or int(agent.max()) >= tf.shape[0]):
+        raise ValueError("point_cloud: cloud index outside the batch's agents x history frames")
+    rot, trans = tf[:, :3, :3], tf[:, :3, 3]
+    xyz = torch.einsum("nij,nj->ni", rot[agent], points[:, :3]) + trans[agent]
+    return torch.cat([xyz, points[:, 3:]], 1)
