@@ -304,7 +304,10 @@ def test_riskmm_forward_loss_on_toy_batch(kind):
     assert out["features"].shape == (2, cfg.model.channels, h, w)
     assert torch.isfinite(out["features"]).all()
     per = cfg.model.channels // cfg.model.compression_ratio * h * w * 16
-    assert out["bits"].tolist() == [[0.0, per, per], [0.0, per, 0.0]]
+    if kind == "none":  # ego only: nothing is received
+        assert out["bits"].tolist() == [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    else:
+        assert out["bits"].tolist() == [[0.0, per, per], [0.0, per, 0.0]]
     losses = model.loss(out, batch)
     assert {"det_cls", "det_box", "det_dir", "pred", "total"} <= set(losses)
     assert torch.isfinite(losses["total"])
@@ -533,3 +536,29 @@ def test_project_first_puts_every_agents_points_on_the_gt_boxes():
     on_box = (hits * near_box).sum((1, 2)) / hits.sum((1, 2))
     assert (hits.sum((1, 2)) > 20).all()
     assert (on_box > 0.99).all(), on_box  # within one cell: no bilinear resampling on the way
+
+
+def test_ego_only_never_encodes_the_other_agents():
+    """model.fusion = none: the other agents' clouds are not encoded, so moving their points
+    changes nothing, not even through the batch statistics of the norms in training mode."""
+    cfg = tiny_config("model.fusion=none")
+    torch.manual_seed(0)
+    model = RiskMM(cfg.model, cfg.data).train()
+    batch = toy_batch(cfg.data, batch_size=2, agents=3, boxes=4, points_per_box=20,
+                      ground_points=100)  # fmt: skip
+    other = batch["point_cloud"] // cfg.data.history % 3 != 0  # points of agents 1, 2
+    moved = dict(batch, points=batch["points"].clone())
+    moved["points"][other, :2] += 3.0
+    with torch.no_grad():
+        a = model.scene_feature(batch)
+        b = model.scene_feature(moved)
+    assert torch.equal(a["fused"], b["fused"]) and torch.equal(a["features"], b["features"])
+    assert float(a["bits"].sum()) == 0.0
+    # ...while the cooperative model does see them.
+    cfg2 = tiny_config("model.fusion=fcooper")
+    torch.manual_seed(0)
+    coop = RiskMM(cfg2.model, cfg2.data).train()
+    with torch.no_grad():
+        assert not torch.equal(
+            coop.scene_feature(batch)["fused"], coop.scene_feature(moved)["fused"]
+        )

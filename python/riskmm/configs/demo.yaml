@@ -18,6 +18,14 @@
 #   sleeping ones 0.9 s).
 # - compression_ratio 2 at float16 (the defaults): 16 x 50 x 88 x 16 bit = 1.13 Mbit per agent
 #   per frame.
+# - model.project_first: every agent's points are moved into the ego frame before the pillars
+#   (OpenCOOD's proj_first), so no feature is resampled by the warp: at 1.6 m cells bilinear
+#   resampling blurs the other agents' features by up to a cell. Measured on the demo set (30
+#   scenes, 126 test samples, one seed each, so differences of ~0.03 are within run-to-run noise):
+#   after 300 stage-1 steps AP@0.5 / EPA projected 0.256 / 0.017, warped 0.246 / 0.004, ego_only
+#   0.220 / -0.038; after 200 more stage-2 steps projected 0.284 / 0.006, ego_only 0.205 / -0.073
+#   (one thread), while the warped full demo had ended at 0.205 / -0.064 against ego_only's
+#   0.240 / -0.031. The paper config keeps the warp (its 0.4 m grid blurs less).
 data:
   history: 2
   voxel_size: [0.8, 0.8, 12.0]
@@ -35,6 +43,7 @@ model:
   temporal_heads: 4
   temporal_downsample: 2
   fusion_heads: 4
+  project_first: true
   map_channels: 32
   map_heads: 4
   risk_heads: 4
