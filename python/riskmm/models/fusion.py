@@ -75,6 +75,9 @@ def _attend(score: torch.Tensor, mask: torch.Tensor, v: torch.Tensor) -> torch.T
 class NoFusion(nn.Module):
     """``none``: ``F_s = F_0`` (module docstring)."""
 
+    # Reads the ego alone: RiskMM then never encodes the other agents' clouds.
+    ego_only = True
+
     def __init__(self, channels: int):
         super().__init__()
         self.channels = channels

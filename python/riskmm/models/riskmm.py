@@ -161,7 +161,7 @@ class RiskMM(nn.Module):
         """Scenario awareness up to F_p: ``{"features": F_p [B, C, H, W], "fused": F_s [B, C, H,
         W], "bits": [B, A] float64}``."""
         agent_mask = batch["agent_mask"].bool()
-        if self.config.fusion == "none":
+        if getattr(self.fusion, "ego_only", False):
             # Ego only: the other agents' clouds are never encoded, so they cost nothing and
             # cannot reach the model through the pillars' / backbone's batch statistics.
             agent_mask = agent_mask.clone()

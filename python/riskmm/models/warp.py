@@ -79,7 +79,8 @@ def project_points_to_ego(
         )
     tf = agent_to_ego.reshape(-1, 4, 4).to(points.dtype)
     agent = torch.div(point_cloud, history, rounding_mode="floor")
-    if agent.numel() and (int(agent.min()) < 0 or int(agent.max()) >= tf.shape[0]):
+    lo, hi = torch.aminmax(agent) if agent.numel() else (0, 0)  # one reduction, one sync
+    if int(lo) < 0 or int(hi) >= tf.shape[0]:
         raise ValueError("point_cloud: cloud index outside the batch's agents x history frames")
     rot, trans = tf[:, :3, :3], tf[:, :3, 3]
     xyz = torch.einsum("nij,nj->ni", rot[agent], points[:, :3]) + trans[agent]
