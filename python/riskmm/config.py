@@ -2,7 +2,7 @@
 
 The shipped configs live in the package (``riskmm/configs/<name>.yaml``): ``demo`` (sized for ~10
 minutes of CPU training on 2 cores) and ``paper`` (the paper's settings). A YAML file holds up to
-three sections, ``data`` (:class:`riskmm.data.SampleConfig`), ``model`` (:class:`ModelConfig`) and
+three sections, ``data`` (:class:`DataConfig`), ``model`` (:class:`ModelConfig`) and
 ``train`` (:class:`TrainConfig`); a key that is not given keeps the dataclass default. Overrides are
 ``"section.key=value"`` strings whose value is parsed as YAML (``"model.fusion=fcooper"``,
 ``"train.lr=1e-3"``, ``"data.voxel_size=[0.8, 0.8, 12]"``).
@@ -10,6 +10,9 @@ three sections, ``data`` (:class:`riskmm.data.SampleConfig`), ``model`` (:class:
 Every key is checked: an unknown key or a value of the wrong type raises ``ValueError`` naming the
 key (``model.fusoin: unknown key``); range checks live in each dataclass's ``__post_init__`` and
 name the field too. Lists become tuples where the field is a tuple.
+
+This module sits below everything that uses it: it imports neither ``riskmm.data`` nor the compiled
+extension (``import riskmm.config`` is cheap and safe in any process).
 """
 
 from __future__ import annotations
@@ -25,11 +28,118 @@ from typing import Any
 
 import yaml
 
-from riskmm.data.sample import SampleConfig
+from riskmm.checks import check_int as _check_int
+from riskmm.checks import check_real as _check_real
+from riskmm.frames import RAW_DT
+from riskmm.grid import BevGrid
 
 FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
 PLANNER_KINDS = ("mpc", "cnn", "modular")
 MPH = 0.44704  # m/s
+COMM_RANGE = 50.0  # metres (DESIGN §2)
+# Class groups of V2XPnP's obj_type (riskmm.data.class_of); gt_classes index into this.
+CLASS_NAMES = ("vehicle", "truck", "pedestrian")
+
+
+@dataclass
+class DataConfig:
+    """The ``data`` section: settings of :class:`riskmm.data.V2XSampleDataset` (defaults: the
+    paper's, DESIGN §2). Also importable as ``SampleConfig`` (its name before the move)."""
+
+    history: int = 5  # frames per agent incl. the latest (2 s at 2 Hz)
+    future: int = 6  # future key frames (3 s at 2 Hz)
+    comm_range: float = COMM_RANGE  # m
+    max_agents: int | None = None  # nearest first; None = all in range
+    ego: str = "first_cav"  # "first_cav" (smallest positive id) or "all_cavs"
+    require_full_history: bool = True  # the ego must have every history frame
+    require_full_future: bool = True  # the ego must have every future frame
+    # Evaluation range / BEV target grid (x_min, y_min, x_max, y_max), m.
+    eval_range: tuple[float, float, float, float] = (-70.4, -40.0, 70.4, 40.0)
+    bev_resolution: float = 0.8  # occupancy / flow cells, m
+    occupancy_classes: tuple[str, ...] = CLASS_NAMES
+    planner_classes: tuple[str, ...] = ("vehicle", "truck")
+    # The model's pillar grid (each agent's own frame; the model voxelises with these, the sample
+    # keeps the points inside it). z spans roof-mounted (~2 m) and pole-mounted (4.5 - 6+ m)
+    # LiDARs, so the ground and objects stay in range for both.
+    voxel_size: tuple[float, float, float] = (0.4, 0.4, 12.0)
+    pc_range: tuple[float, ...] = (-70.4, -40.0, -8.0, 70.4, 40.0, 4.0)
+    # Map per cell: a coarser grid than the targets by default (2 × 0.8 m) to keep the nearest-
+    # polyline search and the tensors small; the model maps feature cell (i, j) to map cell
+    # (i·res_f/res_m, j·res_f/res_m).
+    map_resolution: float = 1.6
+    map_polylines: int = 5  # N_m
+    map_waypoints: int = 10  # N_w
+    map_spacing: float = 1.0  # m between waypoints
+    map_max_distance: float = 30.0  # m
+    # Robustness study.
+    pos_noise_std: float = 0.0  # m
+    heading_noise_std: float = 0.0  # deg
+    delay_ms: float = 0.0
+    seed: int = 0
+    # Ego box: the annotation nearest the ego LiDAR within this radius, else this size.
+    ego_match_radius: float = 2.0
+    ego_size: tuple[float, float] = (4.9, 2.1)
+    skip_bad: bool = False
+
+    def __post_init__(self):
+        def whole(name: str, low: int) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name}: must be an int >= {low}, got {v!r}")
+
+        def positive(name: str, n: int | None = None) -> None:
+            v = getattr(self, name)
+            vals = list(v) if n is not None else [v]
+            if (n is not None and len(vals) != n) or not all(
+                isinstance(x, int | float) and math.isfinite(x) and x > 0 for x in vals
+            ):
+                what = f"{n} finite numbers > 0" if n is not None else "a finite number > 0"
+                raise ValueError(f"{name}: must be {what}, got {v!r}")
+
+        for name in ("history", "future", "map_polylines"):
+            whole(name, 1)
+        whole("map_waypoints", 2)
+        if self.max_agents is not None:
+            whole("max_agents", 1)  # the ego is always one of them
+        if self.ego not in ("first_cav", "all_cavs"):
+            raise ValueError(f"ego: expected 'first_cav' or 'all_cavs', got {self.ego!r}")
+        for name in ("comm_range", "bev_resolution", "map_resolution", "map_spacing"):
+            positive(name)
+        positive("map_max_distance")
+        positive("voxel_size", 3)
+        positive("ego_size", 2)
+        for name, n in (("eval_range", 4), ("pc_range", 6)):
+            v = [float(x) for x in getattr(self, name)]
+            h = n // 2
+            if (
+                len(v) != n
+                or not all(math.isfinite(x) for x in v)
+                or any(v[i] >= v[i + h] for i in range(h))
+            ):
+                raise ValueError(f"{name}: expected {n} finite numbers, mins below maxes")
+        for name in ("pos_noise_std", "heading_noise_std", "delay_ms", "ego_match_radius"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
+        for c in (*self.occupancy_classes, *self.planner_classes):
+            if c not in CLASS_NAMES:
+                raise ValueError(f"occupancy_classes / planner_classes: unknown class {c!r}")
+
+    @property
+    def delay_steps(self) -> int:
+        """Delay in raw 10 Hz steps, rounded half up."""
+        return int(math.floor(self.delay_ms / (RAW_DT * 1000.0) + 0.5))
+
+    def bev_grid(self) -> BevGrid:
+        x0, y0, x1, y1 = self.eval_range
+        return BevGrid(x0, y0, x1, y1, self.bev_resolution)
+
+    def map_grid(self) -> BevGrid:
+        x0, y0, x1, y1 = self.eval_range
+        return BevGrid(x0, y0, x1, y1, self.map_resolution)
+
+
+SampleConfig = DataConfig  # the name before the move (riskmm.data.SampleConfig keeps working)
 
 
 @dataclass
@@ -227,7 +337,7 @@ class TrainConfig:
 class Config:
     """The whole configuration: ``data`` (samples), ``model``, ``train``."""
 
-    data: SampleConfig = field(default_factory=SampleConfig)
+    data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
@@ -252,7 +362,7 @@ class Config:
             yaml.safe_dump(self.to_dict(), f, sort_keys=False)
 
 
-_SECTIONS = {"data": SampleConfig, "model": ModelConfig, "train": TrainConfig}
+_SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig}
 
 
 def shipped_configs() -> list[str]:
@@ -267,7 +377,24 @@ def load_config(
     """A :class:`Config` from a shipped name (``"demo"``, ``"paper"``) or a YAML path, with
     ``"section.key=value"`` overrides applied in order. Raises ``ValueError`` naming the key for an
     unknown key or a bad value, and naming the file for a missing or unreadable one."""
-    raw = _read_yaml(name_or_path)
+    return _with_overrides(_read_yaml(name_or_path), overrides)
+
+
+def apply_overrides(config: Config | dict, overrides: typing.Iterable[str] = ()) -> Config:
+    """``config`` (a :class:`Config` or its ``to_dict()``, e.g. a checkpoint's) with
+    ``"section.key=value"`` overrides applied in order, checked like :func:`load_config`."""
+    raw = config.to_dict() if isinstance(config, Config) else dataclasses_copy(config)
+    return _with_overrides(raw, overrides)
+
+
+def dataclasses_copy(raw: dict) -> dict:
+    """A copy of a nested config dict deep enough that overrides never touch the original."""
+    if not isinstance(raw, dict):
+        raise ValueError(f"config: expected a mapping of sections, got {type(raw).__name__}")
+    return {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+
+
+def _with_overrides(raw: dict, overrides: typing.Iterable[str]) -> Config:
     if isinstance(overrides, str):
         raise ValueError("overrides: expected a list of 'section.key=value' strings, got one str")
     for item in overrides:
@@ -384,18 +511,6 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
     return value
 
 
-def _check_int(name: str, v: Any, low: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < low:
-        raise ValueError(f"{name}: must be an int >= {low}, got {v!r}")
-
-
-def _check_real(name: str, v: Any, low: float, strict: bool = False) -> None:
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-    if not ok or v < low or (strict and v == low):
-        rel = ">" if strict else ">="
-        raise ValueError(f"{name}: must be a finite number {rel} {low:g}, got {v!r}")
-
-
 def _plain(v):
     if isinstance(v, dict):
         return {k: _plain(x) for k, x in v.items()}
@@ -405,6 +520,11 @@ def _plain(v):
 
 
 __all__ = [
+    "CLASS_NAMES",
+    "COMM_RANGE",
+    "DataConfig",
+    "SampleConfig",
+    "apply_overrides",
     "FUSION_KINDS",
     "PLANNER_KINDS",
     "Config",

@@ -154,45 +154,6 @@ def ensure_data(
     return True
 
 
-def _loss_figure(runs: dict[str, Path], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3))
-    for name, run in runs.items():
-        recs = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines() if ln]
-        for ax, stage in zip(axes, (1, 2), strict=True):
-            r = [x for x in recs if x["stage"] == stage]
-            if r:
-                ax.plot([x["step"] for x in r], [x["loss"] for x in r], label=name, lw=1)
-    for ax, stage in zip(axes, (1, 2), strict=True):
-        ax.set_title(f"stage {stage}: total training loss", fontsize=9)
-        ax.set_xlabel("optimiser step", fontsize=8)
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _ordering(rows: dict) -> dict:
-    def cmp(a, b, key, lower):
-        va, vb = rows[a].get(key), rows[b].get(key)
-        if va is None or vb is None or not (np.isfinite(va) and np.isfinite(vb)):
-            return None
-        return bool(va < vb) if lower else bool(va > vb)
-
-    return {
-        "riskmm ap@0.5 > ego_only": cmp("riskmm", "ego_only", "ap@0.5", False),
-        "riskmm epa > ego_only": cmp("riskmm", "ego_only", "epa", False),
-        "riskmm ade < cnn_planner": cmp("riskmm", "cnn_planner", "ade", True),
-        "riskmm ade < constant_velocity": cmp("riskmm", "constant_velocity", "ade", True),
-    }
-
-
 def run_demo(
     out: str | os.PathLike = "runs/demo",
     *,
@@ -207,10 +168,21 @@ def run_demo(
     from torch.utils.data import Subset
 
     from riskmm.data import V2XSampleDataset
-    from riskmm.data.vector_map import DataError
-    from riskmm.evaluate import METRICS, evaluate, json_safe, markdown_table, plot_sweep, sweep
-    from riskmm.train import SampleSource, build_model, load_split, setup_distributed, train
-    from riskmm.viz import render
+    from riskmm.engine import (
+        METRICS,
+        SampleSource,
+        evaluate,
+        load_split,
+        setup_distributed,
+        sweep,
+        train,
+    )
+    from riskmm.errors import DataError
+    from riskmm.models import build_model
+    from riskmm.report.demo_report import ordering as expected_ordering
+    from riskmm.report.demo_report import report_md
+    from riskmm.report.figures import loss_figure, plot_sweep, render
+    from riskmm.report.tables import json_safe, markdown_table
 
     model_factory = model_factory or build_model
     dist = setup_distributed()  # one process; the GPU when there is one, else the CPU
@@ -288,7 +260,7 @@ def run_demo(
 
     # Figures: losses, Fig. 3 / Fig. 4 for a few test samples, robustness curves.
     figs: dict[str, str] = {}
-    _loss_figure(runs, figures / "losses.png")
+    loss_figure(runs, figures / "losses.png")
     figs["losses"] = "figures/losses.png"
     n_viz = min(s.viz_samples, len(test_src))
     picks = np.linspace(0, len(test_src) - 1, n_viz).round().astype(int).tolist()
@@ -311,7 +283,7 @@ def run_demo(
     figs["robustness"] = "figures/robustness.png"
     timing["total"] = time.perf_counter() - t_all
 
-    ordering = _ordering(rows)
+    ordering = expected_ordering(rows)
     report = {
         "rows": rows,
         "ordering": ordering,
@@ -328,156 +300,11 @@ def run_demo(
         },
     }
     (out / "report.json").write_text(json.dumps(json_safe(report), indent=2))
-    (out / "report.md").write_text(_report_md(report, METRICS, markdown_table))
+    (out / "report.md").write_text(report_md(report, METRICS, markdown_table))
     say(f"done in {timing['total']:.0f} s: {out / 'report.md'}")
     return report
 
 
-def _report_md(rep: dict, metrics, markdown_table) -> str:
-    st = rep["settings"]
-    held = rep["ordering"]
-    lines = [
-        "# riskmm demo report",
-        "",
-        f"{'Quick (CI) run' if st['quick'] else 'Full demo run'}: {st['synth']['scenes']} "
-        f"synthetic scenes ({st['train_samples']} train / {st['test_samples']} test samples), "
-        f"{st['steps'][0]} + {st['steps'][1]} optimiser steps per model, shipped `demo` config"
-        + (f" with {', '.join(st['overrides'])}" if st["overrides"] else "")
-        + f". Total time {rep['timing_s']['total']:.0f} s.",
-        "",
-        "## Results on the held-out test split",
-        "",
-        markdown_table(rep["rows"], metrics),
-        "",
-        "Rows: `riskmm` (cooperative fusion, risk map, learned MPC), `ego_only` (the same model "
-        "fed by the ego's LiDAR alone, `model.fusion=none`), `cnn_planner` (the same perception "
-        "with a CNN regressing the plan instead of risk map + MPC), `constant_velocity` (the ego "
-        "keeps its current speed and heading) and `gt_trajectory` (the recorded human path; its "
-        "CR is the reference the paper quotes as 0.142). AP and EPA: higher is better; ADE (m) "
-        "and the collision rates: lower is better. `bits_per_frame` is what the ego receives per "
-        "frame; `latency_ms` is forward + detection per scene on this machine.",
-        "",
-        "## Expected ordering",
-        "",
-    ]
-    for k, v in held.items():
-        mark = "held" if v else ("not shown" if v is None else "did NOT hold")
-        lines.append(f"- {k}: **{mark}**")
-    if not all(held.values()):
-        lines += [
-            "",
-            "Not every expected ordering held in this run. "
-            + (
-                "This is a quick CI run (a handful of steps): its numbers only show that the "
-                "pipeline runs end to end."
-                if st["quick"]
-                else "The CPU budget (minutes of training on a few synthetic scenes) is far "
-                "below the paper's; the rows are reported as measured, none is hidden."
-            ),
-        ]
-    f = rep["figures"]
-    lines += [
-        "",
-        "## Training losses",
-        "",
-        f"![losses]({f['losses']})",
-        "",
-        "Total training loss per optimiser step (log scale) for the three models; left stage 1 "
-        "(scenario awareness: detection and prediction only; cnn_planner shares riskmm's stage "
-        "1), right stage 2 (the whole pipeline, planning loss included). A curve that "
-        "still falls at the end means the budget, not the model, limits the table above.",
-        "",
-        "## Interpretation: risk map and plan (paper Fig. 3)",
-        "",
-    ]
-    lines += [f"![scene]({p})" for p in f["fig3"]]
-    lines += [
-        "",
-        "Left: every agent's latest LiDAR sweep moved into the ego frame (one colour per agent; "
-        "the ego sits at the origin heading +x), GT boxes in green, detections in red with their "
-        "predicted 3 s futures in orange, the ego's planned path in blue against its recorded "
-        "path (dashed). Right: the ego's risk map, the attention of its query over every BEV "
-        "cell; bright cells are where the planner looks for conflicts (the paper's white "
-        "regions). A useful map concentrates on road users near the planned path, not on empty "
-        "road.",
-        "",
-        "## Interpretation: learned MPC weights (paper Fig. 4)",
-        "",
-    ]
-    lines += [f"![weights]({p})" for p in f["fig4"]]
-    lines += [
-        "",
-        "The ego's cost map over the 7 MPC steps: the diagonal of Q over the states "
-        "(s longitudinal position, v speed, l lateral offset, φ heading), R over the controls "
-        "(a acceleration, δ steering, and their coupling), and the linear terms g and h. As in "
-        "the paper: a large negative g[v] that persists over the horizon pushes the ego to move "
-        "on; a large Q[v] with g[v] near zero penalises speed, i.e. the planner brakes.",
-        "",
-        "## Robustness (paper Fig. 5)",
-        "",
-        f"![robustness]({f['robustness']})",
-        "",
-        f"AP@0.5, AP@0.7, EPA, ADE and CR of {' and '.join(rep['sweep']['clean'])} as one "
-        "perturbation grows at a time (x = 0 is the clean data): Gaussian position noise and "
-        "heading noise on the other agents' shared poses, and communication delay. The dashed "
-        "line is ego_only on the clean data: it reads the ego's own LiDAR alone, which none of "
-        "these perturbations touch, so its value holds at every x. Cooperative detection "
-        "degrades as poses get noisier; where the solid curve falls below the dashed one, "
-        "cooperation no longer pays at that noise level. Delay needs raw 10 Hz "
-        "frames; the demo set holds key frames only, so every delay selects the previous key "
-        "frame (0.5 s).",
-        "",
-        "## Timing (s)",
-        "",
-        "| stage | seconds |",
-        "|---|---|",
-    ]
-    lines += [f"| {k} | {v:.1f} |" for k, v in rep["timing_s"].items()]
-    return "\n".join(lines) + "\n"
+from riskmm.cli.demo import add_parser, run_cli  # noqa: E402  (the command, re-exported)
 
-
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "demo",
-        help="synthesise scenes, train riskmm and two baselines, evaluate, write a report",
-        description="Synthesises a V2X set (cached under DIR/data), trains riskmm, ego_only and "
-        "cnn_planner, evaluates them with the constant-velocity and GT-trajectory references on "
-        "the test split and writes DIR/report.md, DIR/report.json and DIR/figures/. About 20 "
-        "minutes on 2 CPU cores; --quick about 3.",
-    )
-    p.add_argument("--out", default="runs/demo", metavar="DIR")
-    p.add_argument("--quick", action="store_true", help="a small CI-sized run")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override for all three models (repeatable)",
-    )
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(handler=run_cli)
-
-
-def run_cli(args, model_factory=None) -> int:
-    try:
-        load_config("demo", args.set)
-    except ValueError as e:
-        print(f"riskmm demo: error: {e}", file=sys.stderr)
-        return 2
-    rep = run_demo(
-        args.out,
-        quick=args.quick,
-        seed=args.seed,
-        overrides=tuple(args.set),
-        progress=not args.no_progress,
-        model_factory=model_factory,
-    )
-    from riskmm.evaluate import METRICS, markdown_table
-
-    print(markdown_table(rep["rows"], METRICS))
-    print(f"\nreport: {Path(args.out) / 'report.md'}")
-    return 0
-
-
-__all__ = ["FULL", "QUICK", "run_demo"]
+__all__ = ["FULL", "QUICK", "add_parser", "run_cli", "run_demo"]

@@ -34,45 +34,10 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from riskmm.grid import BevGrid  # noqa: F401  (re-exported: riskmm.data.raster.BevGrid)
+
 N_A = 8  # map attributes per waypoint
 POLYLINE_CLASSES = ("lane", "boundary", "crosswalk", "road_line")
-
-
-@dataclass(frozen=True)
-class BevGrid:
-    """A BEV grid over ``[x_min, x_max) × [y_min, y_max)`` (ego frame, m) with square cells."""
-
-    x_min: float = -70.4
-    y_min: float = -40.0
-    x_max: float = 70.4
-    y_max: float = 40.0
-    resolution: float = 0.8
-
-    def __post_init__(self):
-        if not self.resolution > 0:
-            raise ValueError(f"resolution: must be > 0, got {self.resolution}")
-        if not (self.x_max > self.x_min and self.y_max > self.y_min):
-            raise ValueError("grid: max must exceed min on x and y")
-
-    @property
-    def width(self) -> int:  # columns, along x
-        return int(round((self.x_max - self.x_min) / self.resolution))
-
-    @property
-    def height(self) -> int:  # rows, along y
-        return int(round((self.y_max - self.y_min) / self.resolution))
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.height, self.width
-
-    def centres(self) -> tuple[np.ndarray, np.ndarray]:
-        """Cell-centre coordinates: ``xs [W]``, ``ys [H]`` (float64)."""
-        r = self.resolution
-        return (
-            self.x_min + (np.arange(self.width) + 0.5) * r,
-            self.y_min + (np.arange(self.height) + 0.5) * r,
-        )
 
 
 def _owners(boxes: np.ndarray, layer: np.ndarray, n_layers: int, grid: BevGrid) -> np.ndarray:

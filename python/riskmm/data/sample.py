@@ -88,8 +88,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
+from riskmm.batch import keys as batch_keys
+from riskmm.config import SampleConfig
 from riskmm.data.raster import (
-    BevGrid,
     MapSegments,
     map_cell_features,
     map_segments,
@@ -104,7 +105,6 @@ from riskmm.data.transforms import (
 )
 from riskmm.data.v2xpnp import (
     CLASS_NAMES,
-    COMM_RANGE,
     KEY_FRAME_STEP,
     RAW_DT,
     Frame,
@@ -116,104 +116,7 @@ from riskmm.data.v2xpnp import (
     warn_skipped,
 )
 from riskmm.data.vector_map import DataError, iter_polylines, load_vector_map
-
-
-@dataclass
-class SampleConfig:
-    """Settings of :class:`V2XSampleDataset` (defaults: the paper's, DESIGN §2)."""
-
-    history: int = 5  # frames per agent incl. the latest (2 s at 2 Hz)
-    future: int = 6  # future key frames (3 s at 2 Hz)
-    comm_range: float = COMM_RANGE  # m
-    max_agents: int | None = None  # nearest first; None = all in range
-    ego: str = "first_cav"  # "first_cav" (smallest positive id) or "all_cavs"
-    require_full_history: bool = True  # the ego must have every history frame
-    require_full_future: bool = True  # the ego must have every future frame
-    # Evaluation range / BEV target grid (x_min, y_min, x_max, y_max), m.
-    eval_range: tuple[float, float, float, float] = (-70.4, -40.0, 70.4, 40.0)
-    bev_resolution: float = 0.8  # occupancy / flow cells, m
-    occupancy_classes: tuple[str, ...] = CLASS_NAMES
-    planner_classes: tuple[str, ...] = ("vehicle", "truck")
-    # The model's pillar grid (each agent's own frame; the model voxelises with these, the sample
-    # keeps the points inside it). z spans roof-mounted (~2 m) and pole-mounted (4.5 - 6+ m)
-    # LiDARs, so the ground and objects stay in range for both.
-    voxel_size: tuple[float, float, float] = (0.4, 0.4, 12.0)
-    pc_range: tuple[float, ...] = (-70.4, -40.0, -8.0, 70.4, 40.0, 4.0)
-    # Map per cell: a coarser grid than the targets by default (2 × 0.8 m) to keep the nearest-
-    # polyline search and the tensors small; the model maps feature cell (i, j) to map cell
-    # (i·res_f/res_m, j·res_f/res_m).
-    map_resolution: float = 1.6
-    map_polylines: int = 5  # N_m
-    map_waypoints: int = 10  # N_w
-    map_spacing: float = 1.0  # m between waypoints
-    map_max_distance: float = 30.0  # m
-    # Robustness study.
-    pos_noise_std: float = 0.0  # m
-    heading_noise_std: float = 0.0  # deg
-    delay_ms: float = 0.0
-    seed: int = 0
-    # Ego box: the annotation nearest the ego LiDAR within this radius, else this size.
-    ego_match_radius: float = 2.0
-    ego_size: tuple[float, float] = (4.9, 2.1)
-    skip_bad: bool = False
-
-    def __post_init__(self):
-        def whole(name: str, low: int) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name}: must be an int >= {low}, got {v!r}")
-
-        def positive(name: str, n: int | None = None) -> None:
-            v = getattr(self, name)
-            vals = list(v) if n is not None else [v]
-            if (n is not None and len(vals) != n) or not all(
-                isinstance(x, int | float) and math.isfinite(x) and x > 0 for x in vals
-            ):
-                what = f"{n} finite numbers > 0" if n is not None else "a finite number > 0"
-                raise ValueError(f"{name}: must be {what}, got {v!r}")
-
-        for name in ("history", "future", "map_polylines"):
-            whole(name, 1)
-        whole("map_waypoints", 2)
-        if self.max_agents is not None:
-            whole("max_agents", 1)  # the ego is always one of them
-        if self.ego not in ("first_cav", "all_cavs"):
-            raise ValueError(f"ego: expected 'first_cav' or 'all_cavs', got {self.ego!r}")
-        for name in ("comm_range", "bev_resolution", "map_resolution", "map_spacing"):
-            positive(name)
-        positive("map_max_distance")
-        positive("voxel_size", 3)
-        positive("ego_size", 2)
-        for name, n in (("eval_range", 4), ("pc_range", 6)):
-            v = [float(x) for x in getattr(self, name)]
-            h = n // 2
-            if (
-                len(v) != n
-                or not all(math.isfinite(x) for x in v)
-                or any(v[i] >= v[i + h] for i in range(h))
-            ):
-                raise ValueError(f"{name}: expected {n} finite numbers, mins below maxes")
-        for name in ("pos_noise_std", "heading_noise_std", "delay_ms", "ego_match_radius"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
-        for c in (*self.occupancy_classes, *self.planner_classes):
-            if c not in CLASS_NAMES:
-                raise ValueError(f"occupancy_classes / planner_classes: unknown class {c!r}")
-
-    @property
-    def delay_steps(self) -> int:
-        """Delay in raw 10 Hz steps, rounded half up."""
-        return int(math.floor(self.delay_ms / (RAW_DT * 1000.0) + 0.5))
-
-    def bev_grid(self) -> BevGrid:
-        x0, y0, x1, y1 = self.eval_range
-        return BevGrid(x0, y0, x1, y1, self.bev_resolution)
-
-    def map_grid(self) -> BevGrid:
-        x0, y0, x1, y1 = self.eval_range
-        return BevGrid(x0, y0, x1, y1, self.map_resolution)
-
+from riskmm.frames import box7_to_5
 
 _EYE4 = np.eye(4)
 
@@ -639,7 +542,7 @@ class V2XSampleDataset(Dataset):
             }
         )
         boxes, valid = _track_boxes(gt.steps, ids, agents.ego_to_world)
-        occupancy, flow = occupancy_flow(boxes[..., [0, 1, 3, 4, 6]], valid, self.cfg.bev_grid())
+        occupancy, flow = occupancy_flow(box7_to_5(boxes), valid, self.cfg.bev_grid())
         return _Rasters(occupancy, flow)
 
     def _planner(self, scene: _Scene, agents: _Agents, gt: _GroundTruth, t: int) -> _Planner:
@@ -856,26 +759,11 @@ def _as_tensors(meta, agents, lidar, gt, rasters, planner, map_cells) -> dict:
 # ---------------------------------------------------------------------------------------------
 # Collate
 
-META_KEYS = ("index", "scenario", "split", "ego_id", "timestamp")
-AGENT_KEYS = (
-    "agent_ids",
-    "agent_is_cav",
-    "agent_hist_valid",
-    "agent_time_offset",
-    "agent_to_ego",
-    "agent_pose",
-)
-GT_KEYS = ("gt_boxes", "gt_classes", "gt_ids", "gt_future", "gt_future_yaw", "gt_future_valid")
-VEH_KEYS = (
-    "veh_ids",
-    "veh_is_ego",
-    "veh_pose",
-    "veh_size",
-    "veh_speed",
-    "veh_speed_valid",
-    "veh_future",
-    "veh_future_valid",
-)
+# The key groups collate batches, from the one schema (riskmm.batch.SCHEMA).
+META_KEYS = batch_keys("list")
+AGENT_KEYS = batch_keys("pad:agent")
+GT_KEYS = batch_keys("pad:gt")
+VEH_KEYS = batch_keys("pad:veh")
 RASTER_KEYS = ("occupancy", "flow")
 
 

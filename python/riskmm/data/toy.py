@@ -30,8 +30,8 @@ import math
 import numpy as np
 import torch
 
+from riskmm.config import SampleConfig
 from riskmm.data.raster import N_A, occupancy_flow
-from riskmm.data.sample import SampleConfig
 from riskmm.data.transforms import invert, se2
 
 

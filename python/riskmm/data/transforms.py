@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from riskmm.frames import wrap_angle  # noqa: F401  (re-exported)
+
 
 def x_to_world(pose) -> np.ndarray:
     """``[4, 4]`` float64 transform of the frame at ``pose`` into the world frame.
@@ -86,11 +88,6 @@ def yaw_of(t: np.ndarray) -> np.ndarray:
     """Heading of the frame's x axis projected on the ground plane: ``atan2(R[1,0], R[0,0])``."""
     t = np.asarray(t)
     return np.arctan2(t[..., 1, 0], t[..., 0, 0])
-
-
-def wrap_angle(a):
-    """Angle(s) wrapped into [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def boxes_to_frame(boxes: np.ndarray, frame_to_world: np.ndarray) -> np.ndarray:

@@ -36,15 +36,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from riskmm.config import CLASS_NAMES, COMM_RANGE  # noqa: F401  (re-exported)
 from riskmm.data.transforms import x_to_world
 from riskmm.data.vector_map import DataError
+from riskmm.frames import KEY_FRAME_STEP, RAW_DT  # noqa: F401  (re-exported)
 
 SPLITS = ("train", "validate", "test")
-KEY_FRAME_STEP = 5  # raw 10 Hz frames per key frame (2 Hz)
-RAW_DT = 0.1  # seconds between raw timestamps
-COMM_RANGE = 50.0  # metres (DESIGN §2)
-
-CLASS_NAMES = ("vehicle", "truck", "pedestrian")
 VEHICLE_TYPES = frozenset({"Car", "PoliceCar", "LongVehicle"})
 TRUCK_TYPES = frozenset({"Truck", "Van", "Bus", "ConcreteTruck", "TrashCan"})
 
@@ -114,6 +111,186 @@ _YamlLoader.add_implicit_resolver(
 )
 
 
+# A fast path for the plain block YAML that frame files are written in (what ``write_frame`` and
+# PyYAML's ``dump`` emit): block mappings and sequences (compact ``- - x`` / ``- k: v`` included),
+# one-line or wrapped flow sequences, and plain scalars that are decimal ints, decimal floats or
+# identifier-like strings. Within that subset the result equals ``yaml.load(text, _YamlLoader)``
+# (same types and values: an int stays an int, ``012`` or ``yes`` are not in the subset); any
+# other text (quotes, anchors, tags, comments, flow mappings, blank lines, tabs, non-ASCII, ...)
+# returns None and is left to PyYAML. It is ~15x faster than the C loader (whose resolver and
+# constructor run in Python), which is most of what indexing a data set costs.
+_FAST_OUTSIDE = re.compile(r"[^ -~\n]|[\"'#&*!|>%@`{}?\\]")
+_FAST_SCALAR = re.compile(
+    r"(?P<int>[-+]?(?:0|[1-9][0-9]*))"
+    r"|(?P<float>[-+]?(?:[0-9]+\.[0-9]*(?:[eE][-+]?[0-9]+)?|[0-9]+[eE][-+]?[0-9]+))"
+    r"|(?P<word>[A-Za-z_][A-Za-z0-9_.\-]*)"
+).fullmatch
+# YAML 1.1 words PyYAML resolves to booleans or null (never strings).
+_YAML_WORDS = frozenset(
+    "yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF null Null NULL".split()
+)
+
+
+class _NotFast(Exception):
+    """The text is outside the fast path's subset."""
+
+
+def _fast_scalar(t: str):
+    m = _FAST_SCALAR(t)
+    kind = None if m is None else m.lastgroup
+    if kind == "float":
+        return float(t)
+    if kind == "int":
+        return int(t)
+    if kind == "word" and t not in _YAML_WORDS:
+        return t
+    raise _NotFast
+
+
+def _fast_flow(s: str, i: int) -> tuple[list, int]:
+    """The flow sequence opening at ``s[i] == "["``: (items, index after its ``]``)."""
+    out: list = []
+    i += 1
+    n = len(s)
+    while True:
+        while i < n and s[i] == " ":
+            i += 1
+        if i >= n:
+            raise _NotFast
+        if s[i] == "]":
+            if out:  # "[1, ]": left to PyYAML
+                raise _NotFast
+            return out, i + 1
+        if s[i] == "[":
+            item, i = _fast_flow(s, i)
+        else:
+            j = i
+            while j < n and s[j] not in ",[]":
+                j += 1
+            item = _fast_scalar(s[i:j].rstrip(" "))
+            i = j
+        out.append(item)
+        while i < n and s[i] == " ":
+            i += 1
+        if i >= n or s[i] not in ",]":
+            raise _NotFast
+        if s[i] == "]":
+            return out, i + 1
+        i += 1
+
+
+class _FastYaml:
+    def __init__(self, text: str):
+        lines = text.split("\n")
+        if lines and lines[-1] == "":
+            lines.pop()
+        self.ind: list[int] = []
+        self.con: list[str] = []
+        for ln in lines:
+            c = ln.lstrip(" ")
+            if not c or c[-1] == " ":
+                raise _NotFast
+            self.ind.append(len(ln) - len(c))
+            self.con.append(c)
+        if not self.con or self.ind[0] != 0 or self.con[0].startswith("- ") or self.con[0] == "-":
+            raise _NotFast  # the document must be a block mapping
+        value, i = self.node(0, 0)
+        if i != len(self.con):
+            raise _NotFast
+        self.value = value
+
+    @staticmethod
+    def _key_line(c: str) -> bool:
+        k, sep, rest = c.partition(":")
+        return bool(sep) and (not rest or rest[0] == " ") and "[" not in k
+
+    def node(self, i: int, n: int):
+        c = self.con[i]
+        if c == "-":
+            raise _NotFast
+        return self.seq(i, n) if c.startswith("- ") else self.mapping(i, n)
+
+    def after(self, i: int, n: int) -> int:
+        """Line i + 1, which must not continue line i (deeper indentation)."""
+        i += 1
+        if i < len(self.con) and self.ind[i] > n:
+            raise _NotFast
+        return i
+
+    def inline(self, s: str, i: int, n: int):
+        """The value written after ``key: `` / ``- `` on line i (of indentation n)."""
+        if s[0] != "[":
+            return _fast_scalar(s), self.after(i, n)
+        if s[-1] == "]" and s.count("[") == 1 and s.count("]") == 1:  # flat, on one line
+            inner = s[1:-1]
+            if not inner.strip(" "):
+                return [], self.after(i, n)
+            return [_fast_scalar(v.strip(" ")) for v in inner.split(",")], self.after(i, n)
+        while s.count("[") != s.count("]"):  # a flow sequence wrapped over more lines
+            i += 1
+            if i >= len(self.con) or self.ind[i] <= n:
+                raise _NotFast
+            s = s + " " + self.con[i]
+        value, end = _fast_flow(s, 0)
+        if end != len(s):
+            raise _NotFast
+        return value, self.after(i, n)
+
+    def mapping(self, i: int, n: int) -> tuple[dict, int]:
+        ind, con = self.ind, self.con
+        out: dict = {}
+        while i < len(con) and ind[i] == n:
+            k, sep, rest = con[i].partition(":")
+            if not sep or k.startswith("- ") or k == "-":
+                raise _NotFast
+            key = _fast_scalar(k)
+            if isinstance(key, float):
+                raise _NotFast
+            if not rest:
+                i += 1
+                if i < len(con) and ind[i] > n:
+                    value, i = self.node(i, ind[i])
+                elif i < len(con) and ind[i] == n and con[i].startswith("- "):
+                    value, i = self.seq(i, n)  # a sequence may sit at the key's indentation
+                else:
+                    value = None
+            elif rest[0] == " " and len(rest) > 1 and rest[1] != " ":
+                value, i = self.inline(rest[1:], i, n)
+            else:
+                raise _NotFast
+            out[key] = value
+        if i < len(con) and ind[i] > n:
+            raise _NotFast
+        return out, i
+
+    def seq(self, i: int, n: int) -> tuple[list, int]:
+        ind, con = self.ind, self.con
+        out: list = []
+        while i < len(con) and ind[i] == n and con[i].startswith("- "):
+            rest = con[i][2:]
+            if rest[0] == " ":
+                raise _NotFast
+            if rest.startswith("- ") or rest == "-" or self._key_line(rest):
+                ind[i], con[i] = n + 2, rest  # a compact nested node: read it in place
+                value, i = self.node(i, n + 2)
+            else:
+                value, i = self.inline(rest, i, n)
+            out.append(value)
+        if i < len(con) and ind[i] > n:
+            raise _NotFast
+        return out, i
+
+
+def _fast_yaml(text: str):
+    """``yaml.load(text, _YamlLoader)`` for a text in the fast path's subset, else None."""
+    if not text.isascii() or _FAST_OUTSIDE.search(text) is not None:
+        return None
+    try:
+        return _FastYaml(text).value
+    except (_NotFast, RecursionError):
+        return None
+
+
 def _floats(value, n: int, path: str, what: str) -> list[float]:
     try:
         out = [float(v) for v in value]
@@ -137,8 +314,10 @@ def read_frame(yaml_path: str | os.PathLike) -> Frame:
         raise DataError(f"{p}: cannot read frame yaml ({e.strerror or e})") from None
     except UnicodeDecodeError as e:
         raise DataError(f"{p}: frame yaml is not text ({e})") from None
+    data = _fast_yaml(text)
     try:
-        data = yaml.load(text, Loader=_YamlLoader)
+        if data is None:
+            data = yaml.load(text, Loader=_YamlLoader)
     except yaml.YAMLError as e:
         raise DataError(f"{p}: corrupt frame yaml ({str(e).splitlines()[0]})") from None
     if not isinstance(data, dict):

@@ -72,8 +72,7 @@ ROAD_EDGE = "RoadEdge"
 _LANE_NAME = re.compile(r"(-?\d+)_(-?\d+)")
 
 
-class DataError(ValueError):
-    """A data file is missing, unreadable or malformed; the message names the file."""
+from riskmm.errors import DataError  # noqa: E402,F401  (re-exported: riskmm.data.DataError)
 
 
 @dataclass

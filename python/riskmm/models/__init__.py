@@ -18,3 +18,9 @@ from riskmm.models.risk_map import RiskMap
 from riskmm.models.riskmm import RiskMM
 from riskmm.models.temporal_fusion import TemporalFusion
 from riskmm.models.warp import warp_to_ego
+
+
+def build_model(cfg) -> RiskMM:
+    """The model a :class:`riskmm.config.Config` names: :class:`RiskMM` (``model.fusion`` and
+    ``model.planner`` pick the variants)."""
+    return RiskMM(cfg.model, cfg.data)

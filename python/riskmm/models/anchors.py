@@ -25,7 +25,8 @@ import math
 
 import torch
 
-from riskmm.data.raster import BevGrid
+from riskmm.frames import box7_to_5
+from riskmm.grid import BevGrid
 
 #: Start of direction bin 0 (OpenCOOD's ``dir_offset``): bins are [π/4, 5π/4) and [5π/4, 9π/4),
 #: so neither anchor yaw (0, π/2) sits on a bin edge.
@@ -135,7 +136,7 @@ def apply_direction(yaw: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
 
 def bev(boxes: torch.Tensor) -> torch.Tensor:
     """``[..., 7]`` (x, y, z, l, w, h, yaw) → ``[..., 5]`` (x, y, l, w, yaw) for the BEV ops."""
-    return boxes[..., [0, 1, 3, 4, 6]]
+    return box7_to_5(boxes)
 
 
 __all__ = [

@@ -25,11 +25,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from riskmm.data.raster import BevGrid
+from riskmm.grid import BevGrid
 from riskmm.models.planner import SELF_RADIUS, MPCPlanner, constant_velocity_plan
 from riskmm.models.risk_map import cell_centres
 
-FUTURE = 6  # planned poses per vehicle
 # CNN crop: CROP_LATERAL cells across, CROP_BEHIND + CROP_AHEAD + 1 cells along the heading.
 CROP_LATERAL = 9
 CROP_BEHIND, CROP_AHEAD = 2, 10
@@ -57,10 +56,10 @@ class CNNPlanner(nn.Module):
     plan [ΣV, 6, 3]``.
     """
 
-    def __init__(self, cfg, grid: BevGrid):
+    def __init__(self, cfg, grid: BevGrid, steps: int = 6):
         super().__init__()
         c, hidden = cfg.channels, cfg.cost_hidden
-        self.grid = grid
+        self.grid, self.future = grid, int(steps)
         along = torch.arange(-CROP_BEHIND, CROP_AHEAD + 1, dtype=torch.float32)
         across = torch.arange(CROP_LATERAL, dtype=torch.float32) - (CROP_LATERAL - 1) / 2
         la, al = torch.meshgrid(across, along, indexing="ij")  # rows lateral, columns along
@@ -76,7 +75,7 @@ class CNNPlanner(nn.Module):
             nn.AdaptiveAvgPool2d((2, 2)),
         )
         self.head = nn.Sequential(
-            nn.Linear(4 * c + 1, hidden), nn.ReLU(), nn.Linear(hidden, FUTURE * 3)
+            nn.Linear(4 * c + 1, hidden), nn.ReLU(), nn.Linear(hidden, self.future * 3)
         )
         with torch.no_grad():
             self.head[-1].weight.mul_(0.01)
@@ -110,9 +109,9 @@ class CNNPlanner(nn.Module):
         mask = veh_mask.bool()
         v0 = None if speed is None else speed[mask].to(x.dtype)
         extra = x.new_zeros(x.shape[0], 1) if v0 is None else 0.1 * v0[:, None]
-        plan = self.head(torch.cat([x, extra], 1)).reshape(-1, FUTURE, 3)
+        plan = self.head(torch.cat([x, extra], 1)).reshape(-1, self.future, 3)
         if v0 is not None:
-            plan = plan + constant_velocity_plan(v0, FUTURE)
+            plan = plan + constant_velocity_plan(v0, self.future)
         return plan
 
 
@@ -132,13 +131,13 @@ def detections_from_gt(batch: dict) -> list[dict]:
     return out
 
 
-def _pad_detections(detections: list[dict], dtype, device):
-    """Per-sample lists -> now [B, K, 2], future [B, K, 6, 2], valid [B, K, 6] (K padded)."""
+def _pad_detections(detections: list[dict], dtype, device, future: int):
+    """Per-sample lists -> now [B, K, 2], future [B, K, F, 2], valid [B, K, F] (K padded)."""
     b_n = len(detections)
     k = max([int(d["boxes"].shape[0]) for d in detections] + [1])
     now = torch.zeros(b_n, k, 2, dtype=dtype, device=device)
-    fut = torch.zeros(b_n, k, FUTURE, 2, dtype=dtype, device=device)
-    valid = torch.zeros(b_n, k, FUTURE, dtype=torch.bool, device=device)
+    fut = torch.zeros(b_n, k, future, 2, dtype=dtype, device=device)
+    valid = torch.zeros(b_n, k, future, dtype=torch.bool, device=device)
     for b, d in enumerate(detections):
         n = int(d["boxes"].shape[0])
         if not n:
@@ -162,16 +161,16 @@ class ModularPlanner(nn.Module):
     :meth:`risk_field` the field itself on a grid (for figures).
     """
 
-    def __init__(self, cfg, steps: int = FUTURE + 1):
+    def __init__(self, cfg, steps: int = 7):
         super().__init__()
-        self.steps = steps
+        self.steps = steps  # MPC steps T = data.future + 1
         self.planner = MPCPlanner(cfg)
 
     def _agents(self, detections, veh_pose, veh_mask):
         """Other agents' predicted positions in each vehicle's own frame: [N, K, 6, 2], valid."""
         mask = veh_mask.bool()
         dtype = veh_pose.dtype
-        now, fut, valid = _pad_detections(detections, dtype, veh_pose.device)
+        now, fut, valid = _pad_detections(detections, dtype, veh_pose.device, self.steps - 1)
         sample = torch.arange(mask.shape[0], device=mask.device)[:, None].expand_as(mask)[mask]
         pose = veh_pose[mask]  # [N, 3]
         now, fut, valid = now[sample], fut[sample], valid[sample]
@@ -185,7 +184,7 @@ class ModularPlanner(nn.Module):
         v0 = veh_speed[mask].to(veh_pose.dtype)
         n, t = v0.shape[0], self.steps
         agents, valid = self._agents(detections, veh_pose.to(v0.dtype), veh_mask)
-        nominal = constant_velocity_plan(v0, FUTURE)[..., :2]  # [N, 6, 2]
+        nominal = constant_velocity_plan(v0, t - 1)[..., :2]  # [N, 6, 2]
         d = nominal[:, None] - agents  # [N, K, 6, 2]
         bump = torch.exp(-0.5 * d.square().sum(-1) / FIELD_SIGMA**2) * valid.to(d.dtype)
         field = bump.sum(1)  # [N, 6] at the nominal poses
@@ -204,11 +203,11 @@ class ModularPlanner(nn.Module):
         """``[B, 6, H, W]`` the field (sum of the agents' Gaussians, peak 1 each) per future step on
         ``grid`` in the ego frame (every agent, no vehicle excluded)."""
         dtype = torch.float32
-        now, fut, valid = _pad_detections(detections, dtype, torch.device("cpu"))
+        now, fut, valid = _pad_detections(detections, dtype, torch.device("cpu"), self.steps - 1)
         cen = cell_centres(grid, dtype)  # [H·W, 2]
         d2 = (cen[None, None, None] - fut[..., None, :]).square().sum(-1)  # [B, K, 6, H·W]
         f = (torch.exp(-0.5 * d2 / FIELD_SIGMA**2) * valid[..., None]).sum(1)
-        return f.reshape(len(detections), FUTURE, *grid.shape)
+        return f.reshape(len(detections), fut.shape[2], *grid.shape)
 
     def forward(self, detections, veh_pose, veh_size, veh_speed, veh_mask) -> torch.Tensor:
         cost = self.cost(detections, veh_pose, veh_speed, veh_mask)

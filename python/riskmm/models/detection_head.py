@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from riskmm.config import ModelConfig
-from riskmm.data.raster import BevGrid
+from riskmm.grid import BevGrid
 from riskmm.models.anchors import (
     DIR_BINS,
     add_sin_difference,

@@ -17,16 +17,18 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from riskmm.batch import vehicle_counts
+
 
 def _split(x: torch.Tensor, counts: list[int]) -> list[np.ndarray]:
-    return [a.detach().cpu().numpy() for a in torch.split(x, counts)]
+    return [a.detach().cpu().numpy() for a in torch.split(x, counts)]  # = batch.split_vehicles
 
 
 def interpret_outputs(outputs: dict, batch: dict, grid_shape: tuple[int, int]) -> list[dict]:
     """Per-sample numpy dicts (module docstring) from model outputs with ``plan [ΣV, 6, 3]`` and,
     when present, ``risk_map [ΣV, H·W]`` and ``cost`` (dict ``Q, R, g, h`` over ``[ΣV, T, …]``)."""
     mask = batch["veh_mask"].bool()
-    counts = mask.sum(1).tolist()
+    counts = vehicle_counts(batch)
     h, w = grid_shape
     per = {"plan": _split(outputs["plan"], counts)}
     if outputs.get("risk_map") is not None:

@@ -23,7 +23,7 @@ import math
 import torch
 from torch import nn
 
-from riskmm.data.raster import BevGrid
+from riskmm.grid import BevGrid
 
 
 class MapEncoder(nn.Module):

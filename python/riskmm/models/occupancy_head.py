@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from riskmm.config import ModelConfig
-from riskmm.data.raster import BevGrid
+from riskmm.grid import BevGrid
 
 OCCUPANCY_STEPS = 7
 FLOW_W_LOW = 0.5  # paper w_l: cells whose GT flow is zero

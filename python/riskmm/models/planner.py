@@ -10,11 +10,12 @@ t + 0.5k, k = 1 … 6, as ``veh_future``. The linearised dynamics use ``v_ref = 
 path to differentiate), and the wheelbase ``l_fr = WHEELBASE_RATIO × box length`` (a passenger car
 of 4.5 m has about 2.7 m), at least ``MIN_WHEELBASE``.
 
-Unsolved problems. ``mpc_solve(..., return_status=True)`` flags problems that ended infeasible, at
-the active-set iteration cap or with a non-positive-definite Hessian. The planner counts them
-(``num_unsolved`` / ``num_problems``, since construction), logs a warning, returns the constant-
-velocity rollout for those rows (detached) and zeroes the gradients of those rows of every MPC
-input (a hook on the inputs), so one bad problem never puts NaN into the model.
+Unsolved problems (one failure path). ``mpc_solve(..., return_status=True)`` flags problems that
+ended infeasible, at the active-set iteration cap or with a non-positive-definite Hessian, and
+sends exactly zero gradient into every input of such a problem. The planner is the one place that
+decides what such a row plans: its constant-velocity rollout (detached). ``status`` leaves the
+planner as ``plan_status``; the run log counts ``plan_status != 0`` (``mpc_failures``), so one bad
+problem never puts NaN into the model and is always counted once.
 
 Losses (:func:`planning_loss`): the planning MSE over the valid future steps of all vehicles,
 ``mean_valid (Δx² + Δy² + yaw_weight·wrap(Δyaw)²)``, and for RiskMM* (``collision_penalty > 0``)
@@ -23,17 +24,16 @@ Losses (:func:`planning_loss`): the planning MSE over the valid future steps of 
 
 from __future__ import annotations
 
-import logging
 import warnings
 
 import torch
 from torch import nn
 
+from riskmm.batch import packed, vehicle_sample
+from riskmm.frames import KEY_DT as DT  # s per control step
+from riskmm.frames import wrap_angle
 from riskmm.ops.mpc import STATUS_OK, mpc_solve
 
-log = logging.getLogger(__name__)
-
-DT = 0.5  # s per control step
 WHEELBASE_RATIO = 0.6  # wheelbase / box length
 MIN_WHEELBASE = 0.5  # m (guards zero-size boxes)
 YAW_WEIGHT = 1.0  # rad² against m² in the planning MSE
@@ -68,19 +68,6 @@ def plan_to_ego(plan: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, plan[..., 2] + pose[:, None, 2]], -1)
 
 
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Angles in (-π, π] (differentiable)."""
-    return torch.atan2(a.sin(), a.cos())
-
-
-def _zero_rows_hook(bad: torch.Tensor):
-    def hook(grad: torch.Tensor) -> torch.Tensor:
-        m = bad.to(grad.device).reshape((-1,) + (1,) * (grad.dim() - 1))
-        return torch.where(m, torch.zeros_like(grad), grad)
-
-    return hook
-
-
 class MPCPlanner(nn.Module):
     """``ops.mpc_solve`` per vehicle (module docstring). Has no parameters: what it learns comes
     from the cost map.
@@ -99,12 +86,10 @@ class MPCPlanner(nn.Module):
         self.u_min = None if cfg.u_min is None else tuple(float(u) for u in cfg.u_min)
         self.u_max = None if cfg.u_max is None else tuple(float(u) for u in cfg.u_max)
         self.relinearize = bool(cfg.relinearize)
-        self.num_problems = 0
-        self.num_unsolved = 0
 
     def _solve(self, x0, q, r, g, h, v_ref, wb):
         with warnings.catch_warnings():
-            # Counted and logged below (once, with the fallback that was taken).
+            # The caller (forward) handles the status: no second report of the same failure.
             warnings.filterwarnings("ignore", message="mpc_solve", category=RuntimeWarning)
             return mpc_solve(
                 x0,
@@ -140,44 +125,28 @@ class MPCPlanner(nn.Module):
                 "U": x0.new_zeros(0, t, 2),
                 "status": torch.zeros(0, dtype=torch.uint8),
             }
-        # Clones: the zero-gradient hooks below then act on the MPC's path alone.
-        ins = [x.clone() for x in (x0, q, cost["R"], cost["g"], cost["h"])]
+        ins = [x0, q, cost["R"], cost["g"], cost["h"]]
         x, u, status = self._solve(*ins, v_ref, wb)
         if self.relinearize:
             solved = (status == STATUS_OK).to(x.device)[:, None]
             v_ref = torch.where(solved, x[..., 1].detach().nan_to_num(), v_ref)
             x, u, status2 = self._solve(*ins, v_ref, wb)
             status = torch.maximum(status, status2)
-        bad_status = status != STATUS_OK  # on status's device (the twin's is x's)
-        bad = bad_status.to(x.device)
-        n_bad = int(bad.sum())
-        self.num_problems += n
-        self.num_unsolved += n_bad
-        if n_bad:
-            log.warning(
-                "MPCPlanner: %d of %d problems unsolved (status codes %s); they drive at "
-                "constant velocity and get zero gradients (%d of %d so far)",
-                n_bad,
-                n,
-                sorted(set(status[bad_status].tolist())),
-                self.num_unsolved,
-                self.num_problems,
-            )
+        # The one place that decides what an unsolved problem plans: its constant-velocity rollout
+        # (detached). Its gradient is zero twice over: the op already sends exactly zero into
+        # every input of an unsolved problem, and torch.where picks the detached rollout. The
+        # count reaches the run log through ``status`` (``plan_status``); the op's own warning is
+        # silenced above because the caller handles the status.
+        bad = (status != STATUS_OK).to(x.device)
+        if bool(bad.any()):
             s_cv = torch.cat([zero[:, None], constant_velocity_plan(speed, t - 1)[..., 0]], 1)
             z_t = torch.zeros_like(s_cv)
             cv_x = torch.stack([s_cv, speed[:, None].expand(n, t), z_t, z_t], -1).detach()
             m = bad[:, None, None]
             x = torch.where(m, cv_x, x)
             u = torch.where(m, torch.zeros_like(u), u)
-            for inp in [*ins, v_ref, wb]:
-                if inp.requires_grad:
-                    inp.register_hook(_zero_rows_hook(bad))
         plan = x[:, 1:, [0, 2, 3]]
         return {"plan": plan, "X": x, "U": u, "status": status}
-
-
-def _vehicles(batch: dict, key: str) -> torch.Tensor:
-    return batch[key][batch["veh_mask"].bool()]
 
 
 def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
@@ -199,9 +168,9 @@ def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
         return plan.sum() * 0
     b_n = mask.shape[0]
     dtype = plan.dtype
-    pose = _vehicles(batch, "veh_pose").to(dtype)
-    size = _vehicles(batch, "veh_size").to(dtype)
-    sample = torch.arange(b_n, device=mask.device)[:, None].expand_as(mask)[mask]  # [N]
+    pose = packed(batch, "veh_pose").to(dtype)
+    size = packed(batch, "veh_size").to(dtype)
+    sample = vehicle_sample(batch)  # [N]
     ego_plan = plan_to_ego(plan, pose)  # [N, K, 3]
     k = plan.shape[1]
 
@@ -278,8 +247,8 @@ def planning_loss(
     """
     plan_weight = 1.0 if config is None else float(config.plan_weight)
     coll = 0.0 if config is None else float(config.collision_penalty)
-    gt = _vehicles(batch, "veh_future").to(plan.dtype)
-    valid = _vehicles(batch, "veh_future_valid").to(plan.dtype)
+    gt = packed(batch, "veh_future").to(plan.dtype)
+    valid = packed(batch, "veh_future_valid").to(plan.dtype)
     err = (plan[..., :2] - gt[..., :2]).square().sum(-1)
     err = err + yaw_weight * wrap_angle(plan[..., 2] - gt[..., 2]).square()
     mse = (err * valid).sum() / valid.sum().clamp(min=1)

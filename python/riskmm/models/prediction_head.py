@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from riskmm.config import ModelConfig
-from riskmm.data.raster import BevGrid
+from riskmm.grid import BevGrid
 from riskmm.models.anchors import decode_boxes, make_anchors
 from riskmm.models.detection_head import (
     DetectionTargets,

@@ -26,7 +26,7 @@ import math
 import torch
 from torch import nn
 
-from riskmm.data.raster import BevGrid
+from riskmm.grid import BevGrid
 
 
 class PositionEmbedding(nn.Module):

@@ -37,8 +37,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from riskmm.config import Config, ModelConfig
-from riskmm.data.sample import SampleConfig
+from riskmm.batch import check_batch_fits
+from riskmm.config import Config, ModelConfig, SampleConfig
+from riskmm.grid import check_model_grids
 from riskmm.models.backbone import BEVBackbone
 from riskmm.models.baselines import CNNPlanner, ModularPlanner
 from riskmm.models.compression import Compression
@@ -60,22 +61,15 @@ QUERY_SNAP = 2.0  # m: a detection this close to a vehicle stands in for it as a
 
 def check_grids(config: ModelConfig, data: SampleConfig) -> None:
     """The warp needs every agent's pillar grid to cover the evaluation range, and the backbone's
-    output (stride ``backbone_out_stride``) must be the fusion / target grid."""
-    x0, y0, x1, y1 = data.eval_range
-    pr = data.pc_range
-    if any(
-        abs(a - b) > 1e-6
-        for a, b in zip((pr[0], pr[1], pr[3], pr[4]), (x0, y0, x1, y1), strict=True)
-    ):
-        raise ValueError(
-            f"data.pc_range: its x/y extent {(pr[0], pr[1], pr[3], pr[4])} must equal "
-            f"data.eval_range {tuple(data.eval_range)} (features are warped on that grid)"
-        )
-    res = data.voxel_size[0] * config.backbone_out_stride
-    if abs(res - data.bev_resolution) > 1e-6:
-        raise ValueError(
-            f"data.bev_resolution: must equal voxel_size × backbone_out_stride = {res:g} m"
-        )
+    output (stride ``backbone_out_stride``) must be the fusion / target grid
+    (:func:`riskmm.grid.check_model_grids`)."""
+    check_model_grids(
+        data.pc_range,
+        data.eval_range,
+        data.voxel_size,
+        data.bev_resolution,
+        config.backbone_out_stride,
+    )
 
 
 class RiskMM(nn.Module):
@@ -152,7 +146,7 @@ class RiskMM(nn.Module):
             )
             self.planner: nn.Module = MPCPlanner(cfg)
         elif cfg.planner == "cnn":
-            self.planner = CNNPlanner(cfg, self.grid)
+            self.planner = CNNPlanner(cfg, self.grid, steps=data.future)
         else:
             self.planner = ModularPlanner(cfg, steps=data.future + 1)
 
@@ -203,6 +197,8 @@ class RiskMM(nn.Module):
         ``risk_map [ΣV, H·W]``, ``cost`` (Q, R, g, h, Z) and ``plan_status [ΣV]``."""
         if stage not in (1, 2):
             raise ValueError(f"stage: expected 1 or 2, got {stage!r}")
+        map_shape = self.map_grid.shape if self.map_encoder is not None else None
+        check_batch_fits(batch, self.grid.shape, map_shape, self.data_config.future)
         out = self.scene_feature(batch)
         f_p = out["features"]
         out["det"] = self.detection_head(f_p)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from riskmm.data.raster import BevGrid
+from riskmm.grid import BevGrid
 
 
 def ego_to_agent_affine(agent_to_ego: torch.Tensor, grid: BevGrid) -> torch.Tensor:

@@ -1,39 +1,14 @@
-"""The ``riskmm`` command line. Each subcommand is a plain function registered in ``main``."""
+"""``riskmm synth``: write synthetic V2X scenes in the V2XPnP-Seq layout."""
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
-import sys
 
-# Before torch is imported: OpenMP threads that busy-wait between parallel regions starve the Rust
-# ops' rayon threads on a small machine (a demo step went from 1.2 s to 6.1 s on 2 busy cores).
-# The user's own setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import riskmm  # noqa: E402
+from riskmm.cli._errors import fail, first_line
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="riskmm",
-        description="RiskMM: cooperative end-to-end driving with a risk map as middleware and "
-        "a learned differentiable MPC planner.",
-    )
-    parser.add_argument("--version", action="version", version=f"riskmm {riskmm.__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    _add_synth(sub)
-    from riskmm import demo, evaluate, train, viz
-
-    train.add_parser(sub)
-    evaluate.add_parser(sub)
-    viz.add_parser(sub)
-    demo.add_parser(sub)
-    return parser
-
-
-def _add_synth(sub) -> None:
+def add_parser(sub) -> None:
     from riskmm.data.synth.roads import KINDS
     from riskmm.data.synth.traffic import TrafficConfig
 
@@ -117,10 +92,10 @@ def _add_synth(sub) -> None:
         action="store_true",
         help="print the occlusion statistic of the written set afterwards",
     )
-    p.set_defaults(handler=_synth)
+    p.set_defaults(handler=run_cli)
 
 
-def _synth(args: argparse.Namespace) -> int:
+def run_cli(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from riskmm.data.synth import SynthConfig, generate_dataset, occlusion_stats
@@ -133,11 +108,7 @@ def _synth(args: argparse.Namespace) -> int:
         raw_frames=args.raw_frames,
     )
     if not (args.spawn_rate > 0 and math.isfinite(args.spawn_rate)):
-        print(
-            f"riskmm synth: error: --spawn-rate: must be > 0, got {args.spawn_rate}",
-            file=sys.stderr,
-        )
-        return 2
+        return fail("synth", f"--spawn-rate: must be > 0, got {args.spawn_rate}")
     cfg = replace(cfg, traffic=replace(cfg.traffic, spawn_rate=args.spawn_rate))
     cfg = replace(
         cfg,
@@ -158,9 +129,8 @@ def _synth(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             overwrite=args.overwrite,
         )
-    except (ValueError, FileExistsError) as e:
-        print(f"riskmm synth: error: {e}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError) as e:  # FileExistsError, an --out that cannot be created
+        return fail("synth", first_line(e))
     print(f"wrote {len(paths)} scenes under {args.out}")
     if args.stats:
         st = occlusion_stats(args.out, progress=not args.no_progress, workers=args.workers)
@@ -170,17 +140,3 @@ def _synth(args: argparse.Namespace) -> int:
             f"{int(st['seen_by_others_only'])} ({100 * st['fraction']:.1f}% of all)"
         )
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    handler = getattr(args, "handler", None)
-    if handler is None:
-        parser.print_help()
-        return 0
-    return int(handler(args) or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

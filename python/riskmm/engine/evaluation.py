@@ -1,0 +1,266 @@
+"""Evaluation: every metric of DESIGN §7 on one split, and the robustness sweep (paper Fig. 5).
+
+Per test sample (one scene at a time, so ``latency_ms`` is per scene) the model runs stage 2
+under ``torch.no_grad``; ``model.detect`` gives boxes, scores and predicted futures. What goes
+into :class:`riskmm.metrics.MetricAccumulator`:
+
+* detection (``ap@0.3/0.5/0.7``): predicted ``boxes [K, 7]`` → (x, y, l, w, yaw) against the
+  sample's GT boxes (all classes), BEV rotated IoU;
+* prediction (``epa``): detections above ``model.score_threshold`` with their ``future [K, 6, 2]``
+  against the GT futures (``gt_future_valid``);
+* occupancy (``occupancy_auc``, ``soft_iou``): ``sigmoid(outputs["occupancy"])`` against the
+  occupancy target, probabilities rounded to 1e-4 (bounds the AUC table; changes the AUC only by
+  the ties this creates);
+* planning (``ade``, ``cr``, ``box_collision_rate``, ``cr_gt``): the ego's row of
+  ``outputs["plan"]`` (ego first among each sample's vehicles; its own frame is the ego frame)
+  with the current pose prepended, against the GT ego future; the other road users for CR are all
+  GT boxes with their GT futures (ego frame). ``cr_gt`` is the CR of the GT ego trajectory (the
+  human reference), same code. Samples whose ego future is not fully valid are left out of
+  planning;
+* ``bits_per_frame``: ``outputs["bits"] [B, A]`` summed over the non-ego agents (what the ego
+  receives), mean over frames; 0 when the model shares nothing (no ``bits``, or ``model.fusion =
+  none``, whose fusion reads the ego alone, so the others need not send);
+* ``latency_ms``: wall time of forward + detect per scene (mean, the first scene excluded as
+  warm-up when there are more).
+
+References, computed in the same pass with the same accumulator code: ``constant_velocity``
+(each vehicle keeps its current speed and heading, i.e. the ego drives straight on at
+``veh_speed``: ADE, CR, box-collision rate) and ``gt_trajectory`` (CR and box-collision rate of
+the GT ego future).
+
+JSON: ``{"metrics": {...}, "references": {"constant_velocity": {...}, "gt_trajectory": {...}},
+"meta": {...}}``, where ``metrics`` holds the twelve DESIGN §7 keys; a metric with no data (e.g.
+no GT box in the split) is ``null``.
+
+Sweep (``--sweep``): the paper's grid, one setting changed at a time from the clean data: position
+noise ``data.pos_noise_std`` 0.2 … 1.0 m, heading noise ``data.heading_noise_std`` 0.2 … 1.0°,
+delay ``data.delay_ms`` 100 … 500 ms (the delay needs the raw 10 Hz frames: ``riskmm synth
+--raw-frames``; on key frames alone every delay selects the previous key frame). Writes the
+sweep JSON and a figure of AP@0.5, AP@0.7, EPA, ADE and CR against each perturbation.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+import numpy as np
+import torch
+from torch import nn
+
+from riskmm.batch import ego_rows
+from riskmm.config import Config
+from riskmm.engine.distributed import to_device
+from riskmm.engine.runlog import mpc_failure_count
+from riskmm.engine.source import SampleSource
+from riskmm.frames import KEY_DT, box7_to_5
+
+#: The metrics of DESIGN §7, in table order.
+METRICS = (
+    "ap@0.3",
+    "ap@0.5",
+    "ap@0.7",
+    "epa",
+    "occupancy_auc",
+    "soft_iou",
+    "ade",
+    "cr",
+    "box_collision_rate",
+    "cr_gt",
+    "bits_per_frame",
+    "latency_ms",
+)
+
+#: The paper's robustness grid (Fig. 5): data config key -> values.
+SWEEP_GRID = {
+    "pos_noise_std": (0.2, 0.4, 0.6, 0.8, 1.0),
+    "heading_noise_std": (0.2, 0.4, 0.6, 0.8, 1.0),
+    "delay_ms": (100.0, 200.0, 300.0, 400.0, 500.0),
+}
+SWEEP_LABELS = {
+    "pos_noise_std": "position noise std (m)",
+    "heading_noise_std": "heading noise std (deg)",
+    "delay_ms": "communication delay (ms)",
+}
+SWEEP_METRICS = ("ap@0.5", "ap@0.7", "epa", "ade", "cr")
+
+_DT = KEY_DT
+
+
+def _np(t) -> np.ndarray:
+    return t.detach().cpu().numpy() if torch.is_tensor(t) else np.asarray(t)
+
+
+def _gt_agents(batch: dict, b: int):
+    """All GT road users of sample b as TTC inputs: poses ``[N, 7, 3]`` (now + 6 future steps,
+    ego frame), sizes ``[N, 2]``, validity ``[N, 7]``."""
+    m = _np(batch["gt_mask"][b]).astype(bool)
+    boxes = _np(batch["gt_boxes"][b])[m]
+    fut = _np(batch["gt_future"][b])[m]
+    fut_yaw = _np(batch["gt_future_yaw"][b])[m]
+    valid = _np(batch["gt_future_valid"][b])[m].astype(bool)
+    now = boxes[:, [0, 1, 6]][:, None]
+    future = np.concatenate([fut, fut_yaw[..., None]], -1)
+    poses = np.concatenate([now, future], 1).astype(np.float64)
+    valid = np.concatenate([np.ones((len(boxes), 1), bool), valid], 1)
+    poses[~valid] = 0.0  # invalid steps may hold padding; they are masked anyway
+    return poses, boxes[:, 3:5].astype(np.float64), valid
+
+
+def _new_accumulator(cfg: Config):
+    from riskmm.metrics import MetricAccumulator
+
+    return MetricAccumulator(epa_score_threshold=cfg.model.score_threshold, dt=_DT)
+
+
+@torch.no_grad()
+def evaluate(
+    model: nn.Module,
+    source: SampleSource,
+    cfg: Config,
+    *,
+    device: torch.device | str = "cpu",
+    progress: bool = False,
+    desc: str = "eval",
+) -> dict:
+    """Every metric (module docstring) of ``model`` on the samples of ``source``."""
+    from tqdm import tqdm
+
+    device = torch.device(device)
+    model.eval()
+    acc = _new_accumulator(cfg)
+    cv = _new_accumulator(cfg)
+    bits, latency = [], []
+    mpc_failures = 0.0
+    for i in tqdm(range(len(source)), desc=desc, unit="scene", disable=not progress):
+        batch = to_device(source.batch([i]), device)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        outputs = model(batch, stage=2)
+        dets = model.detect(outputs)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        latency.append(1000.0 * (time.perf_counter() - t0))
+        failures = mpc_failure_count(outputs)
+        mpc_failures += failures or 0.0
+
+        for b, det in enumerate(dets):
+            m = _np(batch["gt_mask"][b]).astype(bool)
+            gt = _np(batch["gt_boxes"][b])[m]
+            pb, ps = _np(det["boxes"]).astype(np.float64), _np(det["scores"]).astype(np.float64)
+            acc.add_detection(box7_to_5(pb), ps, box7_to_5(gt).astype(np.float64))
+            fut = _np(det["future"]).astype(np.float64).reshape(len(pb), cfg.data.future, 2)
+            acc.add_prediction(
+                pb[:, :2],
+                fut,
+                gt[:, :2],
+                _np(batch["gt_future"][b])[m],
+                _np(batch["gt_future_valid"][b])[m].astype(bool),
+                pred_scores=ps,
+            )
+        occ = torch.sigmoid(outputs["occupancy"].float())
+        acc.add_occupancy(np.round(_np(occ), 4), _np(batch["occupancy"]))
+
+        plan = _np(outputs["plan"]).astype(np.float64)
+        for b, row in enumerate(ego_rows(batch)):
+            ego_v = int(torch.nonzero(batch["veh_is_ego"][b]).flatten()[0])
+            if not bool(batch["veh_future_valid"][b, ego_v].all()):
+                continue
+            zero = np.zeros((1, 1, 3))
+            planned = np.concatenate([zero, plan[row][None]], 1)
+            gt_plan = np.concatenate([zero, _np(batch["veh_future"][b, ego_v])[None]], 1)
+            speed = float(batch["veh_speed"][b, ego_v])
+            const = np.zeros((1, 7, 3))
+            const[0, :, 0] = speed * _DT * np.arange(7)
+            size = _np(batch["veh_size"][b, ego_v])[None].astype(np.float64)
+            agents, agent_size, valid = _gt_agents(batch, b)
+            inputs = (size, agents[None], agent_size[None], valid[None])
+            acc.add_planning(planned, gt_plan, *inputs)
+            cv.add_planning(const, gt_plan, *inputs)
+
+        if "bits" in outputs and cfg.model.fusion != "none":
+            bt = _np(outputs["bits"]).astype(np.float64)
+            am = _np(batch["agent_mask"]).astype(bool) if "agent_mask" in batch else None
+            for b in range(bt.shape[0]):
+                row = bt[b] if am is None else bt[b][am[b][: bt.shape[1]]]
+                bits.append(float(row[1:].sum()))
+        else:
+            bits.extend([0.0] * len(dets))
+
+    m = acc.compute()
+    c = cv.compute()
+    lat = latency[1:] if len(latency) > 1 else latency
+    metrics = {
+        "ap@0.3": m["ap@0.3"],
+        "ap@0.5": m["ap@0.5"],
+        "ap@0.7": m["ap@0.7"],
+        "epa": m["epa"],
+        "occupancy_auc": m["occupancy_auc"],
+        "soft_iou": m["soft_iou"],
+        "ade": m["ade"],
+        "cr": m["cr"],
+        "box_collision_rate": m["box_cr"],
+        "cr_gt": m["cr_gt"],
+        "bits_per_frame": float(np.mean(bits)) if bits else float("nan"),
+        "latency_ms": float(np.mean(lat)) if lat else float("nan"),
+    }
+    return {
+        "metrics": metrics,
+        "references": {
+            "constant_velocity": {
+                "ade": c["ade"],
+                "cr": c["cr"],
+                "box_collision_rate": c["box_cr"],
+            },
+            "gt_trajectory": {"ade": 0.0, "cr": m["cr_gt"], "box_collision_rate": m["box_cr_gt"]},
+        },
+        "meta": {
+            "frames": int(m["frames_detection"]),
+            "planning_scenarios": int(m["scenarios_planning"]),
+            "mpc_failures": mpc_failures,
+            "device": str(device),
+        },
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Robustness sweep
+
+
+def sweep(
+    models: dict[str, nn.Module],
+    make_source: Callable[[Config], SampleSource],
+    cfg: Config,
+    *,
+    grid: dict[str, Sequence[float]] = SWEEP_GRID,
+    device: torch.device | str = "cpu",
+    progress: bool = False,
+) -> dict:
+    """Evaluates every model at the clean setting and at each grid point (one data key changed
+    at a time). ``make_source(data_cfg_config)`` builds the samples of a setting.
+
+    Returns ``{"clean": {name: metrics}, "<key>": {"values": [...], name: [metrics, ...]}}``."""
+    clean_src = make_source(cfg)
+    out: dict = {
+        "clean": {
+            n: evaluate(m, clean_src, cfg, device=device)["metrics"] for n, m in models.items()
+        }
+    }
+    del clean_src
+    for key, values in grid.items():
+        entry: dict = {"values": [float(v) for v in values]}
+        for n in models:
+            entry[n] = []
+        for v in values:
+            c = replace(cfg, data=replace(cfg.data, **{key: float(v)}))
+            src = make_source(c)
+            for n, m in models.items():
+                r = evaluate(m, src, c, device=device, progress=progress, desc=f"{key}={v:g}")
+                entry[n].append(r["metrics"])
+        out[key] = entry
+    return out
+
+
+__all__ = ["METRICS", "SWEEP_GRID", "SWEEP_LABELS", "SWEEP_METRICS", "evaluate", "sweep"]

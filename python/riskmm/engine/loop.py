@@ -1,0 +1,455 @@
+"""The two-stage training loop (paper Sec. IV, Implementation Details; DESIGN §7).
+
+One plain loop, read top to bottom in :func:`train`: per optimiser step, set the learning rate,
+take the next batch of the fixed data order and call :func:`train_step` (``outputs = model(batch,
+stage)``, ``losses = model.loss(outputs, batch)``, check that the loss is finite, backward,
+average the gradients over the processes, clip, step), then log and checkpoint. Where the run
+stands between steps is one :class:`TrainState`. Checkpoint I/O, distributed helpers, the data
+order and the run log are their own modules (``riskmm.engine.checkpoint`` / ``distributed`` /
+``source`` / ``runlog``).
+
+Stages: stage 1 trains scenario awareness alone (``model(batch, stage=1)``: detection and
+prediction heads), stage 2 the whole pipeline. ``train.end_to_end`` skips stage 1 and trains
+stage 2 for ``steps_stage1 + steps_stage2`` steps (the same optimiser budget as the two-stage run,
+the paper's Table III baseline). ``train.epochs_stage*`` replace the step counts with ``epochs ×
+batches per epoch``.
+
+Optimiser and schedule: each stage is its own AdamW run (``train.lr``, ``train.weight_decay``) with
+its own schedule: linear warm-up over ``train.warmup_steps``, then cosine annealing from ``lr`` to
+``lr_min_ratio × lr`` at the stage's last step. The optimiser is rebuilt at the start of stage 2
+(stage 1's moments belong to a different objective).
+
+Data order: epoch ``e`` visits ``numpy.random.default_rng([seed, e]).permutation(n)``, split over
+the processes like ``DistributedSampler`` (padded by wrapping to a multiple of the world size,
+process ``r`` takes every ``world``-th index from ``r``), in batches of ``train.batch_size`` (the
+last one may be smaller). The order continues across the stage boundary. ``(epoch, batch)`` is
+saved in every checkpoint, so a resumed run sees the same batches.
+
+Files under RUN (rank 0 writes them): ``config.yaml``; ``log.jsonl`` (one JSON object per
+optimiser step: ``step`` counting from 1 across both stages, ``stage``, ``lr``, ``loss`` (the
+total), ``loss_<term>`` per term, ``grad_norm``, and ``mpc_failures`` when the model reports
+them); TensorBoard scalars under ``tb/``; ``checkpoints/last.pt`` every ``train.checkpoint_every``
+steps, at each stage end and on SIGTERM, plus ``checkpoints/stage1.pt`` / ``stage2.pt`` at the
+stage ends. Checkpoints are written atomically (temporary file, fsync, rename, fsync of the
+folder) and hold the model, optimiser, schedule, data order and RNG states (torch, numpy, python,
+CUDA), all loadable with ``torch.load(weights_only=True)``. A fresh run also writes ``last.pt`` at
+step 0, so a run that diverges early still leaves a loadable, finite checkpoint.
+
+Resume (``--resume``): loads ``checkpoints/last.pt`` and its config (``--set`` overrides still
+apply, e.g. to extend ``train.steps_stage2``), cuts ``log.jsonl`` back to the checkpoint's step
+and purges later TensorBoard events, then continues: on the CPU the logged losses equal those of
+an uninterrupted run exactly.
+
+Stops: a non-finite loss or gradient norm (or non-finite parameters after a step, or an op that
+refuses NaN / inf inputs inside the model, e.g. the MPC's cost weights) ends training
+with :class:`NonFiniteLoss` (the CLI prints one line and exits 3); ``last.pt`` is not overwritten,
+so it stays the last good one. SIGTERM (and SIGINT) finish the current step, write ``last.pt`` and
+end with :class:`Interrupted` (the CLI exits 143). Under torchrun the stop decision is agreed by
+all processes (it rides on the per-step loss all-reduce), so no process waits on a dead peer.
+
+Distributed (``torchrun --nproc_per_node=N -m riskmm train ...``): torch.distributed with gloo on
+the CPU and nccl on GPUs. Every process builds the same model from the same seed (parameters are
+also broadcast from rank 0), takes its share of each epoch, and after backward the gradients are
+averaged with one all-reduce of their concatenation (a parameter without a gradient on every
+process keeps none, as in single-process training), so the replicas stay identical.
+
+Determinism: seeds fix the initialisation, dropout and data order; on the CPU the loop also runs
+with ``torch.use_deterministic_algorithms(True, warn_only=True)`` (restored afterwards), without
+which accumulating index ops sum in a thread-dependent order and two runs drift apart by an ulp.
+Exact resume holds for single-process CPU runs; under torchrun only rank 0's RNG state is saved.
+
+Samples: with ``train.in_memory`` every sample is built once and batches are collated from the
+list (no DataLoader workers: on 2 cores, 2 torch threads plus workers collapse throughput);
+otherwise a DataLoader with ``train.num_workers`` workers builds them per batch, in the same order.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from riskmm.config import Config
+from riskmm.engine.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    build_model,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from riskmm.engine.distributed import (
+    Dist,
+    all_reduce_sum,
+    average_gradients,
+    broadcast_parameters,
+    to_device,
+)
+from riskmm.engine.runlog import RunLog, mpc_failure_count
+from riskmm.engine.source import SampleSource, epoch_batches, load_split
+from riskmm.errors import Interrupted, NonFiniteError, NonFiniteLoss
+
+
+def exists(v) -> bool:
+    return v is not None
+
+
+def stage_plan(cfg: Config, batches_per_epoch: int) -> list[tuple[int, int]]:
+    """``[(stage, optimiser steps), ...]``: stage 1 then 2, or stage 2 alone (end_to_end)."""
+    tc = cfg.train
+    n1 = tc.epochs_stage1 * batches_per_epoch if exists(tc.epochs_stage1) else tc.steps_stage1
+    n2 = tc.epochs_stage2 * batches_per_epoch if exists(tc.epochs_stage2) else tc.steps_stage2
+    if tc.end_to_end:
+        return [(2, n1 + n2)]
+    return [(1, n1), (2, n2)]
+
+
+def cosine_lr(stage_step: int, stage_steps: int, cfg: Config) -> float:
+    """Learning rate of the ``stage_step``-th step (0-based) of a stage of ``stage_steps``:
+    linear warm-up, then cosine from ``lr`` down to ``lr_min_ratio × lr`` at the last step."""
+    tc = cfg.train
+    lr_min = tc.lr * tc.lr_min_ratio
+    if stage_step < tc.warmup_steps:
+        return tc.lr * (stage_step + 1) / (tc.warmup_steps + 1)
+    span = max(stage_steps - 1 - tc.warmup_steps, 1)
+    progress = min(max(stage_step - tc.warmup_steps, 0) / span, 1.0)
+    return lr_min + 0.5 * (tc.lr - lr_min) * (1.0 + math.cos(math.pi * progress))
+
+
+def _one_line(terms: dict[str, float]) -> str:
+    bad = [f"{k}={v}" for k, v in terms.items() if not math.isfinite(v)]
+    return ", ".join(bad[:6])
+
+
+@dataclass
+class TrainResult:
+    model: nn.Module
+    config: Config
+    step: int
+    run_dir: Path
+
+
+@dataclass
+class TrainState:
+    """Where a run stands between two optimiser steps (all of it goes into a checkpoint)."""
+
+    model: nn.Module
+    optimizer: torch.optim.Optimizer
+    plan: list[tuple[int, int]]  # [(stage, steps), ...]
+    step: int = 0  # optimiser steps done, across the stages
+    stage_idx: int = 0  # index into plan
+    stage_step: int = 0  # steps done in the current stage
+    epoch: int = 0  # data order: epoch and batch cursor within it
+    cursor: int = 0
+    params: list[nn.Parameter] = field(default_factory=list)
+
+    @property
+    def stage(self) -> int:
+        return self.plan[min(self.stage_idx, len(self.plan) - 1)][0]
+
+    def payload(self, cfg: Config, world: int) -> dict:
+        """The checkpoint of this state (DESIGN §7)."""
+        tc = cfg.train
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": cfg.to_dict(),
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "schedule": {
+                "kind": "cosine",
+                "stage": self.stage,
+                "stage_step": self.stage_step,
+                "stage_steps": self.plan[min(self.stage_idx, len(self.plan) - 1)][1],
+                "lr": tc.lr,
+                "lr_min_ratio": tc.lr_min_ratio,
+                "warmup_steps": tc.warmup_steps,
+            },
+            "data_order": {
+                "epoch": self.epoch,
+                "batch": self.cursor,
+                "seed": tc.seed,
+                "world": world,
+            },
+            "rng": rng_state(),
+            "step": self.step,
+            "stage_index": self.stage_idx,
+            "stage_step": self.stage_step,
+        }
+
+
+def train_step(
+    state: TrainState, batch: dict, stage: int, cfg: Config, dist: Dist, stop_flag: bool
+) -> tuple[dict, bool]:
+    """One optimiser step on ``batch``: forward, loss, finiteness check, backward, gradient
+    average, clip, step. Returns ``(record, stopping)``: the log record (without ``step`` /
+    ``lr``) and whether any process asked to stop (the flag rides on the loss all-reduce).
+
+    Raises :class:`NonFiniteLoss` on a non-finite loss, gradient norm, or an op inside the model
+    that refused a non-finite value (:class:`riskmm.errors.NonFiniteError`)."""
+    model, optimizer, params, tc = state.model, state.optimizer, state.params, cfg.train
+    at = f"step {state.step + 1} (stage {stage})"
+    try:
+        outputs = model(batch, stage=stage)
+        losses = model.loss(outputs, batch)
+    except NonFiniteError as e:
+        # A diverged network hands NaN / inf to an op that checks its inputs (the MPC refuses a
+        # non-finite Q): that is the same stop as a non-finite loss.
+        raise NonFiniteLoss(
+            f"non-finite values inside the model at {at}: {str(e).splitlines()[0][:120]}"
+        ) from None
+    names = ["total", *sorted(k for k in losses if k != "total")]
+    mpc_failures = mpc_failure_count(outputs)
+    report = torch.stack([losses[k].detach().float().reshape(()) for k in names])
+    extra = [float(mpc_failures) if exists(mpc_failures) else 0.0, float(stop_flag)]
+    report = torch.cat([report, report.new_tensor(extra)])
+    report = all_reduce_sum(report, dist)  # one all-reduce: losses, failures, stop flag
+    terms = {
+        k: float(v) / dist.world for k, v in zip(names, report[: len(names)].tolist(), strict=True)
+    }
+    if not all(math.isfinite(v) for v in terms.values()):
+        raise NonFiniteLoss(f"non-finite loss at {at}: {_one_line(terms)}")
+
+    optimizer.zero_grad(set_to_none=True)
+    losses["total"].backward()
+    average_gradients(params, dist)
+    grads = [p.grad for p in params if exists(p.grad)]
+    if exists(tc.grad_clip):
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
+    else:
+        grad_norm = (
+            float(
+                torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+            )
+            if grads
+            else 0.0
+        )
+    if not math.isfinite(grad_norm):
+        raise NonFiniteLoss(f"non-finite gradient norm at {at}, loss {terms['total']:.4g}")
+    optimizer.step()
+
+    record = {"stage": stage, "loss": terms["total"]}
+    record.update({f"loss_{k}": v for k, v in terms.items() if k != "total"})
+    record["grad_norm"] = grad_norm
+    if exists(mpc_failures):
+        record["mpc_failures"] = report[len(names)].item()
+    record["_terms"] = terms
+    return record, report[-1].item() > 0
+
+
+def load_init_state(model: nn.Module, init_state: dict) -> None:
+    """Loads ``init_state`` (another run's model state) where names and shapes match."""
+    own = model.state_dict()
+    fit = {k: v for k, v in init_state.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(fit, strict=False)
+
+
+def train(
+    cfg: Config,
+    run_dir,
+    *,
+    data: SampleSource | None = None,
+    data_dir=None,
+    resume: bool = False,
+    model_factory: Callable[[Config], nn.Module] = build_model,
+    progress: bool = True,
+    dist: Dist | None = None,
+    handle_signals: bool = True,
+    init_state: dict | None = None,
+) -> TrainResult:
+    """Trains per the module docstring and returns the trained model.
+
+    Args:
+        cfg: the configuration (on ``resume`` the checkpoint's, see
+            :func:`riskmm.engine.checkpoint.resume_config`).
+        run_dir: RUN (created).
+        data: the training samples; or ``data_dir``, whose ``train`` split is loaded.
+        resume: continue from ``RUN/checkpoints/last.pt``.
+        model_factory: builds the model from the config (:func:`riskmm.models.build_model`).
+        dist: the torchrun place of this process (``setup_distributed``; default: alone).
+        init_state: a fresh run starts from these weights where names and shapes match the
+            model (e.g. another variant's ``stage1.pt`` model state, to share its scenario
+            awareness); the others keep their initialisation.
+
+    Raises:
+        NonFiniteLoss, Interrupted: see the module docstring.
+    """
+    dist = dist or Dist()
+    run_dir = Path(run_dir)
+    ckpt_dir = run_dir / "checkpoints"
+    tc = cfg.train
+    if exists(tc.num_threads):
+        torch.set_num_threads(tc.num_threads)
+
+    # ---- determinism: on the CPU some accumulating index ops (scatter / index_put with
+    # accumulate) otherwise sum in a thread-dependent order, and runs drift by an ulp per step.
+    was_deterministic = torch.are_deterministic_algorithms_enabled()
+    was_warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    if dist.device.type == "cpu":
+        torch.use_deterministic_algorithms(True, warn_only=True)
+
+    # ---- resume point, seeds, model
+    ckpt = load_checkpoint(ckpt_dir / "last.pt") if resume else None
+    torch.manual_seed(tc.seed)
+    np.random.seed(tc.seed)
+    random.seed(tc.seed)
+    model = model_factory(cfg).to(dist.device)
+    if exists(ckpt):
+        model.load_state_dict(ckpt["model"])
+    elif exists(init_state):
+        load_init_state(model, init_state)
+    broadcast_parameters(model, dist)
+    params = [p for p in model.parameters() if p.requires_grad]
+
+    if data is None:
+        if data_dir is None:
+            raise ValueError("train: give data or data_dir")
+        data = load_split(data_dir, "train", cfg, progress=progress and dist.main)
+    batches_per_epoch = len(epoch_batches(len(data), tc.batch_size, tc.seed, 0, 0, dist.world))
+    plan = stage_plan(cfg, batches_per_epoch)
+    total_steps = sum(n for _, n in plan)
+
+    if dist.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(run_dir / "config.yaml")
+    log = RunLog(run_dir, enabled=dist.main, resume_step=ckpt["step"] if exists(ckpt) else None)
+
+    def make_optimizer():
+        return torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+
+    state = TrainState(model=model, optimizer=make_optimizer(), plan=plan, params=params)
+    if exists(ckpt):
+        if ckpt["data_order"]["world"] != dist.world:
+            raise ValueError(
+                f"{ckpt_dir / 'last.pt'}: written by {ckpt['data_order']['world']} process(es), "
+                f"resumed with {dist.world}: the data order would change (resume with the same "
+                "--nproc_per_node)"
+            )
+        state.step, state.stage_idx = ckpt["step"], ckpt["stage_index"]
+        state.stage_step = ckpt["stage_step"]
+        state.epoch, state.cursor = ckpt["data_order"]["epoch"], ckpt["data_order"]["batch"]
+        if state.stage_idx < len(plan) and state.stage_step < plan[state.stage_idx][1]:
+            state.optimizer.load_state_dict(ckpt["optimizer"])
+        set_rng_state(ckpt["rng"])
+
+    def save(*names: str) -> None:
+        if not dist.main:
+            return
+        payload = state.payload(cfg, dist.world)
+        for name in names:
+            save_checkpoint(ckpt_dir / name, payload)
+
+    # ---- signals: finish the step, checkpoint, stop
+    stop = {"signal": 0}
+    old_handlers = {}
+    if handle_signals:
+
+        def on_signal(signum, frame):
+            stop["signal"] = signum
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            old_handlers[sig] = signal.signal(sig, on_signal)
+
+    if not exists(ckpt):
+        save("last.pt")  # step 0: a good checkpoint exists even if the first steps diverge
+    last_good = state.step
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=total_steps,
+        initial=state.step,
+        desc="train",
+        unit="step",
+        disable=not (progress and dist.main),
+    )
+    model.train()
+    batches = epoch_batches(len(data), tc.batch_size, tc.seed, state.epoch, dist.rank, dist.world)
+    batch_iter = data.batches(batches[state.cursor :])
+    t_start = time.perf_counter()
+    try:
+        while state.stage_idx < len(plan):
+            stage, stage_steps = plan[state.stage_idx]
+            if state.stage_step >= stage_steps:  # stage done (also: resumed at its end)
+                state.stage_idx, state.stage_step = state.stage_idx + 1, 0
+                state.optimizer = make_optimizer()
+                continue
+
+            # learning rate of this step
+            lr = cosine_lr(state.stage_step, stage_steps, cfg)
+            for group in state.optimizer.param_groups:
+                group["lr"] = lr
+
+            # next batch of the fixed order
+            if state.cursor >= len(batches):
+                state.epoch, state.cursor = state.epoch + 1, 0
+                batches = epoch_batches(
+                    len(data), tc.batch_size, tc.seed, state.epoch, dist.rank, dist.world
+                )
+                batch_iter = data.batches(batches)
+            batch = to_device(next(batch_iter), dist.device)
+            state.cursor += 1
+
+            record, stopping = train_step(state, batch, stage, cfg, dist, stop["signal"] != 0)
+            state.step += 1
+            state.stage_step += 1
+
+            # log
+            terms = record.pop("_terms")
+            log.write({"step": state.step, "stage": stage, "lr": lr, **record})
+            bar.update(1)
+            if dist.main and progress:
+                shown = {k: f"{v:.3g}" for k, v in list(terms.items())[:5]}
+                bar.set_postfix(stage=stage, lr=f"{lr:.2e}", **shown)
+
+            # checkpoint
+            stage_end = state.stage_step >= stage_steps
+            if state.step % tc.checkpoint_every == 0 or stage_end or stopping:
+                if not all(bool(torch.isfinite(p).all()) for p in params):
+                    raise NonFiniteLoss(
+                        f"non-finite parameters after step {state.step} (stage {stage})"
+                    )
+                save("last.pt", *([f"stage{stage}.pt"] if stage_end else []))
+                last_good = state.step
+            if stopping:
+                raise Interrupted(
+                    f"stopped by signal at step {state.step}; {ckpt_dir / 'last.pt'} holds it",
+                    signum=stop["signal"] or signal.SIGTERM,
+                )
+    except NonFiniteLoss as e:
+        raise NonFiniteLoss(
+            f"{e}; {ckpt_dir / 'last.pt'} is the last good checkpoint (step {last_good})"
+        ) from None
+    finally:
+        bar.close()
+        log.close()
+        torch.use_deterministic_algorithms(was_deterministic, warn_only=was_warn_only)
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+    if dist.main and progress:
+        dt = time.perf_counter() - t_start
+        print(
+            f"trained {total_steps} steps in {dt:.0f} s; checkpoints in {ckpt_dir}", file=sys.stderr
+        )
+    return TrainResult(model=model, config=cfg, step=state.step, run_dir=run_dir)
+
+
+__all__ = [
+    "TrainResult",
+    "TrainState",
+    "cosine_lr",
+    "load_init_state",
+    "stage_plan",
+    "train",
+    "train_step",
+]

@@ -1,0 +1,108 @@
+"""The samples of a split and the fixed data order (DESIGN §7).
+
+``SampleSource``: ``len(source)`` samples, ``source.batch(indices)`` a collated batch; built once
+in memory (the CPU demo) or per batch by a DataLoader. ``epoch_batches``: epoch ``e`` visits
+``numpy.random.default_rng([seed, e]).permutation(n)``, split over the processes like
+``DistributedSampler`` (padded by wrapping to a multiple of the world size, process ``r`` takes
+every ``world``-th index from ``r``), in batches of ``train.batch_size`` (the last one may be
+smaller).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+
+from riskmm.config import Config
+
+
+def exists(v) -> bool:
+    return v is not None
+
+
+class SampleSource:
+    """The samples of one split: ``len(source)`` samples, ``source.batch(indices)`` a collated
+    batch of those samples (ordered as given), ``source.batches(lists)`` an iterator over several.
+
+    ``in_memory=True`` builds every sample once (with a progress bar) and collates from the list;
+    otherwise each batch is built when asked, by a DataLoader with ``num_workers`` workers when
+    iterating with :meth:`batches`."""
+
+    def __init__(self, dataset, *, in_memory: bool, num_workers: int = 0, progress: bool = False):
+        from riskmm.data import collate
+
+        self.dataset = dataset
+        self.collate = collate
+        self.num_workers = num_workers
+        self.samples: list[dict] | None = None
+        if in_memory:
+            from tqdm import tqdm
+
+            self.samples = [
+                dataset[i]
+                for i in tqdm(
+                    range(len(dataset)),
+                    desc="building samples",
+                    unit="sample",
+                    disable=not progress,
+                )
+            ]
+
+    def __len__(self) -> int:
+        return len(self.samples) if exists(self.samples) else len(self.dataset)
+
+    def batch(self, indices: Sequence[int]) -> dict:
+        if exists(self.samples):
+            return self.collate([self.samples[i] for i in indices])
+        return self.collate([self.dataset[i] for i in indices])
+
+    def batches(self, lists: Sequence[Sequence[int]]) -> Iterator[dict]:
+        if exists(self.samples) or self.num_workers == 0:
+            for indices in lists:
+                yield self.batch(indices)
+            return
+        from torch.utils.data import DataLoader
+
+        loader = DataLoader(
+            self.dataset,
+            batch_sampler=[list(map(int, b)) for b in lists],
+            collate_fn=self.collate,
+            num_workers=self.num_workers,
+        )
+        yield from loader
+
+
+def load_split(
+    root: str | os.PathLike, split: str, cfg: Config, *, progress: bool = False
+) -> SampleSource:
+    """The samples of ``split`` under ``root`` (V2XPnP-Seq layout) for ``cfg.data``."""
+    from riskmm.data import V2XSampleDataset
+
+    dataset = V2XSampleDataset(root, split, cfg.data)
+    if len(dataset) == 0:
+        raise ValueError(f"{os.fspath(root)}: no samples in split {split!r}")
+    return SampleSource(
+        dataset,
+        in_memory=cfg.train.in_memory,
+        num_workers=cfg.train.num_workers,
+        progress=progress,
+    )
+
+
+def epoch_batches(
+    n: int, batch_size: int, seed: int, epoch: int, rank: int = 0, world: int = 1
+) -> list[list[int]]:
+    """The batches (lists of sample indices) process ``rank`` of ``world`` visits in ``epoch``
+    (module docstring: a seeded permutation, split as ``DistributedSampler`` does)."""
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    total = math.ceil(n / world) * world
+    if total > n:
+        perm = np.concatenate([perm, np.resize(perm, total - n)])
+    mine = perm[rank::world].tolist()
+    return [mine[i : i + batch_size] for i in range(0, len(mine), batch_size)]
+
+
+__all__ = ["SampleSource", "epoch_batches", "load_split"]

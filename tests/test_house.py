@@ -1,0 +1,132 @@
+"""The package's layering rules (issue 14) and the failures a user can cause in the CLI."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import riskmm
+from riskmm.config import load_config
+from riskmm.data import toy_batch
+
+RISKMM_ROOT = str(Path(riskmm.__file__).resolve().parent.parent)
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([RISKMM_ROOT, os.environ.get("PYTHONPATH", "")])}
+
+
+def _modules_after(code: str) -> set[str]:
+    out = subprocess.run(
+        [sys.executable, "-c", f"import sys\n{code}\nprint('\\n'.join(sorted(sys.modules)))"],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        check=True,
+    ).stdout
+    return set(out.split())
+
+
+def test_config_loads_neither_the_data_code_nor_the_extension_nor_torch():
+    mods = _modules_after("import riskmm.config; riskmm.config.load_config('paper')")
+    assert not {m for m in mods if m.startswith("riskmm.data")}
+    assert "riskmm._core" not in mods and "torch" not in mods
+
+
+def test_evaluation_imports_nothing_from_the_training_loop():
+    mods = _modules_after("import riskmm.engine.evaluation, riskmm.report.figures")
+    assert "riskmm.engine.loop" not in mods and "riskmm.train" not in mods
+
+
+def _model(overrides=()):
+    from riskmm.models import RiskMM
+
+    cfg = load_config("demo", ["model.channels=8", "model.pfn_channels=8", *overrides])
+    torch.manual_seed(0)
+    return RiskMM(cfg.model, cfg.data), cfg
+
+
+def test_a_batch_built_for_another_grid_raises_a_value_error_naming_the_grid():
+    model, cfg = _model()
+    other = load_config("demo", ["data.bev_resolution=0.8", "data.voxel_size=[0.4, 0.4, 12]"])
+    batch = toy_batch(other.data, batch_size=1, agents=2, boxes=2)
+    with pytest.raises(ValueError, match=r"grid is 100 x 176 cells.*the model's grid is 50 x 88"):
+        model(batch, stage=2)
+
+
+@pytest.mark.parametrize("planner", ["mpc", "cnn", "modular"])
+def test_every_planner_plans_the_configured_horizon(planner):
+    model, cfg = _model(["data.future=4", f"model.planner={planner}"])
+    batch = toy_batch(cfg.data, batch_size=2, agents=2, boxes=4, seed=3)
+    model.train()
+    out = model(batch, stage=2)
+    n = int(batch["veh_mask"].sum())
+    assert out["plan"].shape == (n, 4, 3)
+    losses = model.loss(out, batch)
+    assert torch.isfinite(losses["total"])
+    losses["total"].backward()
+    model.eval()
+    with torch.no_grad():
+        assert model(batch, stage=2)["plan"].shape == (n, 4, 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# the CLI: one line and an exit code for every failure a user can cause
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run(
+        [sys.executable, "-m", "riskmm", *args],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["synth", "--out", "/proc/riskmm-test/x", "--scenes", "1"],
+        ["demo", "--out", "/proc/riskmm-test/x", "--quick", "--no-progress"],
+        ["demo", "--set", "model.fusoin=none", "--quick"],
+        ["eval", "--checkpoint", "/nonexistent.pt", "--data", "/tmp"],
+    ],
+)
+def test_bad_input_is_one_line_with_exit_code_2(args):
+    r = _cli(*args)
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"riskmm {args[0]}: error: "), r.stderr[-2000:]
+
+
+def test_set_takes_several_pairs_after_one_flag():
+    from riskmm.cli import build_parser
+
+    a = build_parser().parse_args(["demo", "--set", "a=1", "b=2", "--set", "c=3"])
+    assert a.set == ["a=1", "b=2", "c=3"]
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_during_synth_is_one_line_with_its_exit_code(tmp_path, sig, code):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "riskmm", "synth", "--out", str(tmp_path / "d"), "--scenes", "50",
+         "--no-progress"],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+    # Wait until the command runs (the data folder appears), then signal it.
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "d").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err[-2000:]
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("riskmm synth: "), err[-2000:]
