@@ -14,6 +14,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from riskmm import _core
+from riskmm.errors import NonFiniteError
 from riskmm.ops import mpc_solve, mpc_solve_torch
 from riskmm.ops.mpc import (
     RIDGE,
@@ -543,6 +544,30 @@ def test_non_finite_names_argument(k, bad):
         mpc_solve(*prob)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("k", range(7))
+def test_non_finite_input_is_a_non_finite_error(backend, k):
+    """On the Rust path the core's check raises it (``Error::NonFinite``), on the twin's the
+    Python one: the same type and message either way."""
+    prob = list(make_problem(2, 4, seed=0))
+    prob[k] = prob[k].clone()
+    prob[k].view(-1)[-1] = float("nan")
+    with pytest.raises(NonFiniteError, match=rf"^{NAMES[k]}: contains NaN or inf$"):
+        mpc_solve(*prob, backend=backend)
+
+
+def test_non_finite_error_comes_from_the_rust_core():
+    """The compiled solver itself (no Python check in between) raises riskmm.errors'
+    NonFiniteError, for the problem tensors and the bounds alike."""
+    prob = [a.numpy().copy() for a in make_problem(2, 4, seed=0)]
+    prob[1][0, 0, 0, 0] = float("inf")
+    with pytest.raises(NonFiniteError, match="^Q: contains NaN or inf$"):
+        _core.mpc_solve_f64(*prob, DT, None, None, None, 10)
+    prob = [a.numpy().copy() for a in make_problem(2, 4, seed=0)]
+    with pytest.raises(NonFiniteError, match="^v_max: contains NaN or inf$"):
+        _core.mpc_solve_f64(*prob, DT, np.array([np.nan, 1.0]), None, None, 10)
+
+
 def test_bad_values():
     prob = list(make_problem(2, 4, seed=0))
     short = make_problem(2, 1, seed=0)
@@ -579,8 +604,37 @@ def test_bad_dtypes():
 
 
 def test_core_exports_match_stub():
-    for name in ("mpc_solve_f32", "mpc_solve_f64", "mpc_backward_f32", "mpc_backward_f64"):
+    for name in ("mpc_solve_f32", "mpc_solve_f64"):
         assert callable(getattr(_core, name))
+    assert isinstance(_core.MpcFactorization, type)
+    assert not hasattr(_core, "mpc_backward_f64")  # the factorisation's method replaced it
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_factorization_backward_is_repeatable_and_none_is_zero(dtype):
+    """The opaque factorisation keeps its own copies: the backward may run again (torch's
+    retain_graph) with the same result, whatever happened to the returned arrays since; None is a
+    zero incoming gradient; a gradient of the wrong dtype is a TypeError naming it."""
+    prob = [a.numpy().astype(dtype) for a in make_problem(5, 6, seed=3)]
+    solve = _core.mpc_solve_f64 if dtype == np.float64 else _core.mpc_solve_f32
+    lo = np.full((5, 6, 2), -0.5, dtype=dtype)
+    x, u, status, fac = solve(*prob, DT, None, lo, -lo, 20)
+    assert x.dtype == dtype and u.dtype == dtype and status.dtype == np.uint8
+    assert repr(fac) == f"MpcFactorization(B=5, T=6, dtype={np.dtype(dtype).name})"
+    rng = np.random.default_rng(0)
+    gx, gu = rng.standard_normal(x.shape).astype(dtype), rng.standard_normal(u.shape).astype(dtype)
+    first = fac.backward(gx, gu)
+    x[:] = np.nan  # the adjoint reads the factorisation's solution, not these arrays
+    u[:] = np.nan
+    again = fac.backward(gx, gu)
+    assert len(first) == 8 and first[-1].dtype == np.uint8
+    for a, b in zip(first, again, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    for a, b in zip(fac.backward(None, gu), fac.backward(np.zeros_like(gx), gu), strict=True):
+        assert np.array_equal(a, b)
+    other = np.float32 if dtype == np.float64 else np.float64
+    with pytest.raises(TypeError, match="grad_x"):
+        fac.backward(gx.astype(other), gu)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -14,12 +14,27 @@ from riskmm import _core, cli
 PKG = Path(riskmm.__file__).parent
 
 
+def _params(node: ast.FunctionDef) -> list[str]:
+    return [a.arg for a in node.args.posonlyargs + node.args.args + node.args.kwonlyargs]
+
+
+def _stub_body() -> list[ast.stmt]:
+    return ast.parse((PKG / "_core.pyi").read_text()).body
+
+
 def _stub_functions() -> dict[str, list[str]]:
-    tree = ast.parse((PKG / "_core.pyi").read_text())
+    return {node.name: _params(node) for node in _stub_body() if isinstance(node, ast.FunctionDef)}
+
+
+def _stub_classes() -> dict[str, dict[str, list[str]]]:
     return {
-        node.name: [a.arg for a in node.args.posonlyargs + node.args.args + node.args.kwonlyargs]
-        for node in tree.body
-        if isinstance(node, ast.FunctionDef)
+        node.name: {
+            f.name: _params(f)
+            for f in node.body
+            if isinstance(f, ast.FunctionDef) and not f.name.startswith("_")
+        }
+        for node in _stub_body()
+        if isinstance(node, ast.ClassDef)
     }
 
 
@@ -27,9 +42,22 @@ def test_stub_lists_exactly_the_compiled_functions_with_their_parameters():
     compiled = {
         name: list(inspect.signature(obj).parameters)
         for name, obj in vars(_core).items()
-        if callable(obj) and not name.startswith("_")
+        if callable(obj) and not isinstance(obj, type) and not name.startswith("_")
     }
     assert _stub_functions() == compiled
+
+
+def test_stub_lists_exactly_the_compiled_classes_with_their_methods():
+    compiled = {
+        name: {
+            m: list(inspect.signature(getattr(cls, m)).parameters)
+            for m in vars(cls)
+            if not m.startswith("_") and callable(getattr(cls, m))
+        }
+        for name, cls in vars(_core).items()
+        if isinstance(cls, type) and not name.startswith("_")
+    }
+    assert _stub_classes() == compiled
 
 
 def test_py_typed_ships():

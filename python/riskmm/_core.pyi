@@ -1,4 +1,4 @@
-"""Type stub of the compiled module ``riskmm._core`` (crates/riskmm_core/src/python.rs).
+"""Type stub of the compiled module ``riskmm._core`` (crates/riskmm_core/src/python/).
 
 Use the ops through ``riskmm.ops``, which validates inputs and wraps them for torch.
 """
@@ -85,10 +85,22 @@ def raycast_lidar(
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32]]: ...
 
 # ---- mpc ---- (crates/riskmm_core/src/mpc; validated and wrapped by riskmm.ops.mpc)
-# Inputs, X, U and gradients are float32 (the *_f32 functions) or float64 (*_f64); the solver
-# state lam, factor, mu, cond is float64 in both (computed in f64); `active` and `status` are uint8.
-# The backward returns the seven input gradients, then `adjoint_failed` [B] uint8; problems whose
-# status is not OK (or whose adjoint fails) get exactly zero gradients.
+# Inputs, X, U and gradients are float32 (mpc_solve_f32) or float64 (mpc_solve_f64); `status` is
+# uint8 (STATUS_*). The solver state the backward pass reuses stays in Rust, in the returned
+# MpcFactorization.
+
+class MpcFactorization:
+    """The state one ``mpc_solve_*`` call leaves for its backward pass (opaque, immutable)."""
+
+    def backward(
+        self,
+        grad_x: npt.NDArray[np.float32] | npt.NDArray[np.float64] | None,
+        grad_u: npt.NDArray[np.float32] | npt.NDArray[np.float64] | None,
+    ) -> tuple[npt.NDArray[np.float32] | npt.NDArray[np.float64] | npt.NDArray[np.uint8], ...]:
+        """(dx0, dQ, dR, dg, dh, dv_ref, dwheelbase, adjoint_failed [B] uint8) in the forward's
+        dtype; None is a zero gradient; problems whose status is not OK (or whose adjoint fails)
+        get exactly zero gradients."""
+
 def mpc_solve_f32(
     x0: npt.NDArray[np.float32],
     q: npt.NDArray[np.float32],
@@ -103,14 +115,7 @@ def mpc_solve_f32(
     u_max: npt.NDArray[np.float32] | None,
     max_iter: int,
 ) -> tuple[
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.uint8],
-    npt.NDArray[np.uint8],
-    npt.NDArray[np.float64],
+    npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.uint8], MpcFactorization
 ]: ...
 def mpc_solve_f64(
     x0: npt.NDArray[np.float64],
@@ -126,50 +131,5 @@ def mpc_solve_f64(
     u_max: npt.NDArray[np.float64] | None,
     max_iter: int,
 ) -> tuple[
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.uint8],
-    npt.NDArray[np.uint8],
-    npt.NDArray[np.float64],
+    npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.uint8], MpcFactorization
 ]: ...
-def mpc_backward_f32(
-    x0: npt.NDArray[np.float32],
-    q: npt.NDArray[np.float32],
-    r: npt.NDArray[np.float32],
-    g: npt.NDArray[np.float32],
-    h: npt.NDArray[np.float32],
-    v_ref: npt.NDArray[np.float32],
-    wheelbase: npt.NDArray[np.float32],
-    dt: float,
-    x: npt.NDArray[np.float32],
-    u: npt.NDArray[np.float32],
-    lam: npt.NDArray[np.float64],
-    factor: npt.NDArray[np.float64],
-    active: npt.NDArray[np.uint8],
-    cond: npt.NDArray[np.float64],
-    status: npt.NDArray[np.uint8],
-    grad_x: npt.NDArray[np.float32],
-    grad_u: npt.NDArray[np.float32],
-) -> tuple[npt.NDArray[np.float32] | npt.NDArray[np.uint8], ...]: ...
-def mpc_backward_f64(
-    x0: npt.NDArray[np.float64],
-    q: npt.NDArray[np.float64],
-    r: npt.NDArray[np.float64],
-    g: npt.NDArray[np.float64],
-    h: npt.NDArray[np.float64],
-    v_ref: npt.NDArray[np.float64],
-    wheelbase: npt.NDArray[np.float64],
-    dt: float,
-    x: npt.NDArray[np.float64],
-    u: npt.NDArray[np.float64],
-    lam: npt.NDArray[np.float64],
-    factor: npt.NDArray[np.float64],
-    active: npt.NDArray[np.uint8],
-    cond: npt.NDArray[np.float64],
-    status: npt.NDArray[np.uint8],
-    grad_x: npt.NDArray[np.float64],
-    grad_u: npt.NDArray[np.float64],
-) -> tuple[npt.NDArray[np.float64] | npt.NDArray[np.uint8], ...]: ...

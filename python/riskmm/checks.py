@@ -1,11 +1,12 @@
 """The argument checks every module uses: each failure is a ``ValueError`` / ``TypeError`` whose
 message starts with the name of the argument or config key, as the user wrote it.
 
-Numbers (config fields, op keyword arguments): :func:`check_int`, :func:`check_real`,
-:func:`check_positive`. Tensors (the ops): :func:`as_tensor`, :func:`check_dtype`,
-:func:`check_ndim`, :func:`check_finite` (raises :class:`riskmm.errors.NonFiniteError`). This module
-imports numpy and the error types only; the tensor checks import torch when first called, so the
-config can use the number checks without importing torch.
+Numbers (config fields, model and op keyword arguments): :func:`check_int`, :func:`check_real`,
+:func:`check_positive`. This module imports nothing (the config uses it without torch). The
+tensor checks of the ops (``as_tensor``, ``check_dtype``, ``check_ndim``, ``check_finite``, which
+raises :class:`riskmm.errors.NonFiniteError`) live beside the ops in ``riskmm.ops._checks``, the
+metrics' array checks in ``riskmm.metrics._inputs``: each takes its own input kind (torch tensors
+vs numpy arrays), so they are two small sets, deliberately.
 """
 
 from __future__ import annotations

@@ -95,7 +95,7 @@ fn check_boxes(arg: &'static str, boxes: &[f64]) -> Result<usize> {
     }
     for (i, r) in boxes.chunks_exact(BOX_DIM).enumerate() {
         if r.iter().any(|v| !v.is_finite()) {
-            return Err(Error::invalid(arg, format!("box {i} contains NaN or inf")));
+            return Err(Error::non_finite(arg, format!("box {i} contains NaN or inf")));
         }
         if r[2] < 0.0 || r[3] < 0.0 {
             return Err(Error::invalid(
@@ -512,7 +512,7 @@ pub fn time_to_collision(
         ));
     }
     if ego.iter().any(|v| !v.is_finite()) {
-        return Err(Error::invalid("ego", "contains NaN or inf"));
+        return Err(Error::non_finite("ego", "contains NaN or inf"));
     }
     for (arg, s) in [("ego_size", ego_size), ("agent_size", agent_size)] {
         if s.iter().any(|v| !v.is_finite() || *v < 0.0) {
@@ -522,7 +522,7 @@ pub fn time_to_collision(
     if let Some(i) = (0..b * n * t)
         .find(|&i| valid[i] && agents[3 * i..3 * i + 3].iter().any(|v| !v.is_finite()))
     {
-        return Err(Error::invalid(
+        return Err(Error::non_finite(
             "agents",
             format!(
                 "pose (scenario {}, agent {}, step {}) is valid but contains NaN or inf",
@@ -635,7 +635,7 @@ mod tests {
     fn bad_boxes_are_errors() {
         assert!(matches!(
             box_iou_bev(&[0.0, 0.0, f64::NAN, 1.0, 0.0], &[]),
-            Err(Error::InvalidArgument { arg: "a", .. })
+            Err(Error::NonFinite { arg: "a", .. })
         ));
         assert!(matches!(
             boxes_overlap(&[], &[0.0, 0.0, -1.0, 1.0, 0.0]),

@@ -161,7 +161,7 @@ struct Pose {
 
 fn parse_pose(m: &[f64; 16]) -> Result<Pose> {
     if m.iter().any(|v| !v.is_finite()) {
-        return Err(Error::invalid("sensor_to_world", "contains NaN or inf"));
+        return Err(Error::non_finite("sensor_to_world", "contains NaN or inf"));
     }
     let bottom = [m[12], m[13], m[14], m[15]];
     if bottom != [0.0, 0.0, 0.0, 1.0] {
@@ -213,7 +213,7 @@ fn prepare_boxes(
     let mut out = Vec::with_capacity(k);
     for (i, b) in boxes.chunks_exact(BOX_COLS).enumerate() {
         if b.iter().any(|v| !v.is_finite()) {
-            return Err(Error::invalid(
+            return Err(Error::non_finite(
                 "boxes",
                 format!("row {i} contains NaN or inf"),
             ));
@@ -777,8 +777,8 @@ mod tests {
         let pose = identity_at(0.0, 0.0, 2.0);
         let mut c = cfg(vec![0.0], 10);
         let arg = |r: Result<Scan>| match r {
-            Err(Error::InvalidArgument { arg, .. }) => arg,
-            other => panic!("expected InvalidArgument, got {other:?}"),
+            Err(Error::InvalidArgument { arg, .. } | Error::NonFinite { arg, .. }) => arg,
+            other => panic!("expected InvalidArgument or NonFinite, got {other:?}"),
         };
         assert_eq!(arg(raycast(&pose, &c, &[1.0; 6], None)), "boxes");
         assert_eq!(

@@ -10,6 +10,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from riskmm.errors import NonFiniteError
+
 
 def as_tensor(x: object, name: str) -> torch.Tensor:
     """A torch tensor view of ``x`` (tensors pass through; numpy arrays are wrapped, no copy)."""
@@ -33,8 +35,10 @@ def check_ndim(t: torch.Tensor, name: str, ndim: int, shape_doc: str) -> None:
 
 
 def check_finite(t: torch.Tensor, name: str) -> None:
+    """:class:`~riskmm.errors.NonFiniteError` (a ``ValueError``) if ``t`` holds NaN or inf: the
+    type the Rust core's ``Error::NonFinite`` maps to, so both paths of an op raise the same."""
     if not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name}: contains NaN or inf")
+        raise NonFiniteError(f"{name}: contains NaN or inf")
 
 
 def float_tuple(x: object, name: str, n: int) -> tuple[float, ...]:

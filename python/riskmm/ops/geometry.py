@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from riskmm import _core
+from riskmm.errors import NonFiniteError
 from riskmm.ops._checks import as_tensor, check_dtype, check_finite, check_ndim
 
 _FLOATS = (torch.float32, torch.float64)
@@ -224,7 +225,7 @@ def check_ttc_inputs(
         if bool((x < 0).any()):
             raise ValueError(f"{name}: sizes must be >= 0")
     if bool((~torch.isfinite(ta) & tv[..., None]).any()):
-        raise ValueError("agents: contains NaN or inf at a step marked valid")
+        raise NonFiniteError("agents: contains NaN or inf at a step marked valid")
     return te, tes, ta, tas, tv
 
 

@@ -236,7 +236,8 @@ pub struct Solution<T> {
     pub cond: Vec<f64>,
 }
 
-/// What the backward pass needs of the forward result (borrowed, e.g. from numpy arrays).
+/// What the backward pass needs of the forward result (borrowed, e.g. from the `Solution` that
+/// the bindings' `MpcFactorization` keeps).
 #[derive(Clone, Copy, Debug)]
 pub struct SolutionView<'a, T> {
     pub x: &'a [T],
@@ -313,7 +314,7 @@ fn check_finite<T: Real>(arg: &'static str, s: &[T]) -> Result<()> {
         .iter()
         .fold(T::zero(), |a, &v| a + v * T::zero());
     if !acc.iter().fold(tail, |a, &v| a + v).finite() {
-        return Err(Error::invalid(arg, "contains NaN or inf"));
+        return Err(Error::non_finite(arg, "contains NaN or inf"));
     }
     Ok(())
 }
@@ -484,8 +485,14 @@ impl<T: Real> One<'_, T> {
         }
     }
 
+    /// X from U by the dynamics, starting at `x0`.
     fn rollout(&self, u: &[T], x: &mut [T]) {
-        let mut xk = self.x0;
+        self.rollout_from(self.x0, u, x);
+    }
+
+    /// X from U by the dynamics, starting at `x_start` (the adjoint's dX starts at 0).
+    fn rollout_from(&self, x_start: Vector4<T>, u: &[T], x: &mut [T]) {
+        let mut xk = x_start;
         for k in 0..self.t {
             x[4 * k..4 * k + 4].copy_from_slice(xk.as_slice());
             if k + 1 < self.t {
@@ -500,6 +507,25 @@ impl<T: Real> One<'_, T> {
             c.qs[k] = self.qk(k);
             c.rs[k] = sym2(&self.r[4 * k..]) + ridge;
             c.dy[k] = self.dy(k);
+        }
+    }
+
+    /// The adjoint's linear term in U, `q_adj = Suᵀ gx + gu` (`Su` the map from U to X of the
+    /// dynamics), by one backward sweep: `[T, 2]` into `qadj`.
+    fn adjoint_linear_term(&self, gx: &[T], gu: &[T], qadj: &mut [T]) {
+        let t = self.t;
+        let mut nu = Vector4::zeros();
+        for k in (0..t).rev() {
+            let mut qa = vec2(&gu[2 * k..]);
+            if k + 1 < t {
+                let d = self.dy(k);
+                qa += d.bt(&nu);
+                nu = vec4(&gx[4 * k..]) + d.at(&nu);
+            } else {
+                nu = vec4(&gx[4 * k..]);
+            }
+            qadj[2 * k] = qa[0];
+            qadj[2 * k + 1] = qa[1];
         }
     }
 }
@@ -713,6 +739,10 @@ fn solve_constrained<T: Real>(
 /// reach the gradients of their own problem only. A problem that was not solved (`sol.status`
 /// not OK) or whose adjoint fails (`Grads::adjoint_failed`) gets exactly zero gradients, whatever
 /// its incoming gradients; the others are unaffected.
+///
+/// Per problem: the adjoint solve ([`Adjoint::solve`]) gives `(dX, dU, dλ)`, the solution of the
+/// KKT system at the solution with the incoming gradients as its right-hand side, and
+/// [`input_grads`] turns them into the gradients of the inputs.
 pub fn backward<T: Real>(
     p: &Problem<'_, T>,
     sol: &SolutionView<'_, T>,
@@ -724,51 +754,25 @@ pub fn backward<T: Real>(
     let m = num_constraints(t);
     check_len("grad_x", grad_x, &[b, t, 4], "[B, T, 4]")?;
     check_len("grad_u", grad_u, &[b, t, 2], "[B, T, 2]")?;
-    check_len("x", sol.x, &[b, t, 4], "[B, T, 4]")?;
-    check_len("u", sol.u, &[b, t, 2], "[B, T, 2]")?;
-    check_len("lam", sol.lam, &[b, t, 4], "[B, T, 4]")?;
-    check_len("factor", sol.factor, &[b, t, FACTOR_LEN], "[B, T, 11]")?;
-    if !sol.active.is_empty() {
-        check_len("active", sol.active, &[b, m], "[B, 6T - 2]")?;
-    }
-    if !sol.cond.is_empty() {
-        check_len("cond", sol.cond, &[b, 4, t, t], "[B, 2T, 2T]")?;
-    }
-    if !sol.status.is_empty() {
-        check_len("status", sol.status, &[b], "[B]")?;
-    }
-    // Sizes of validated inputs: no overflow; allocated fallibly all the same.
-    let z = |n: usize| try_filled(n, T::zero(), "gradients");
-    let mut gr = Grads {
-        x0: z(b * 4)?,
-        q: z(b * t * 16)?,
-        r: z(b * t * 4)?,
-        g: z(b * t * 4)?,
-        h: z(b * t * 2)?,
-        v_ref: z(b * t)?,
-        wheelbase: z(b)?,
-        adjoint_failed: try_filled(b, 0u8, "adjoint_failed")?,
-    };
+    sol.validate(b, t)?;
+    let mut gr = Grads::zeros(b, t)?;
     if b == 0 {
         return Ok(gr);
     }
-    /// Per-task scratch (f64): the widened inputs, incoming gradients and solution of one
-    /// problem, and the adjoint's work arrays.
+    /// Per-task scratch: one problem's inputs, incoming gradients and solution widened to f64,
+    /// and the adjoint's work arrays.
     struct Scratch {
         inp: InBuf,
         gx: Vec<f64>,
         gu: Vec<f64>,
         x: Vec<f64>,
         u: Vec<f64>,
-        dx: Vec<f64>,
-        du: Vec<f64>,
-        dlam: Vec<f64>,
-        qadj: Vec<f64>,
-        dmu: Vec<f64>,
-        dmu_full: Vec<f64>,
-        act: Vec<usize>,
-        cond: Option<Condensed<f64>>,
+        adj: Adjoint,
     }
+    // The stored condensed factor of problem i, if the forward pass kept them.
+    let n2 = 4 * t * t;
+    let stored_cond =
+        |i: usize| (sol.cond.len() == b * n2).then(|| &sol.cond[n2 * i..n2 * (i + 1)]);
     gr.x0
         .par_chunks_mut(4)
         .zip(gr.q.par_chunks_mut(16 * t))
@@ -787,123 +791,247 @@ pub fn backward<T: Real>(
                 gu: Vec::new(),
                 x: Vec::new(),
                 u: Vec::new(),
-                dx: vec![0.0; 4 * t],
-                du: vec![0.0; 2 * t],
-                dlam: vec![0.0; 4 * t],
-                qadj: vec![0.0; 2 * t],
-                dmu: vec![0.0; 2 * t + 1],
-                dmu_full: vec![0.0; m],
-                act: Vec::with_capacity(m),
-                cond: None,
+                adj: Adjoint::new(t, m),
             },
-            |s, (i, (((((((gx0, gq), grr), gg), gh), gv), gl), failed))| {
+            |s, (i, (((((((x0, q), r), g), h), v_ref), wheelbase), failed))| {
                 if sol.status.get(i).is_some_and(|&st| st != STATUS_OK) {
                     return; // not solved: the gradient stays exactly zero
                 }
                 let one = One::wide(p, i, &mut s.inp);
-                let gxi = wide(&grad_x[4 * t * i..4 * t * (i + 1)], &mut s.gx);
-                let gui = wide(&grad_u[2 * t * i..2 * t * (i + 1)], &mut s.gu);
-                let x = wide(&sol.x[4 * t * i..4 * t * (i + 1)], &mut s.x);
-                let u = wide(&sol.u[2 * t * i..2 * t * (i + 1)], &mut s.u);
-                let lam = &sol.lam[4 * t * i..4 * t * (i + 1)];
+                let gx = wide(&grad_x[4 * t * i..4 * t * (i + 1)], &mut s.gx);
+                let gu = wide(&grad_u[2 * t * i..2 * t * (i + 1)], &mut s.gu);
                 let fac = &sol.factor[FACTOR_LEN * t * i..FACTOR_LEN * t * (i + 1)];
                 let act: &[u8] = if sol.active.is_empty() {
                     &[]
                 } else {
                     &sol.active[m * i..m * (i + 1)]
                 };
-                s.act.clear();
-                s.act.extend((0..act.len()).filter(|&j| act[j] != 0));
-                if s.act.is_empty() {
-                    one.linear_solve(fac, Vector4::zeros(), gxi, gui, &mut s.dx, &mut s.du);
-                    one.costates(gxi, &s.dx, None, &mut s.dlam);
-                } else {
-                    let c = s.cond.get_or_insert_with(|| Condensed::new(t));
-                    let n2 = 4 * t * t;
-                    let ok = if sol.cond.len() == b * n2 {
-                        c.set_factor(&sol.cond[n2 * i..n2 * (i + 1)]);
-                        true
-                    } else {
-                        one.load_condensed(c);
-                        c.build(one.x0, one.g, one.h)
-                    };
-                    // q_adj = Suᵀ grad_x + grad_u (the adjoint's linear term in U).
-                    let mut nu = Vector4::zeros();
-                    for k in (0..t).rev() {
-                        let mut qa = vec2(&gui[2 * k..]);
-                        if k + 1 < t {
-                            let d = one.dy(k);
-                            qa += d.bt(&nu);
-                            nu = vec4(&gxi[4 * k..]) + d.at(&nu);
-                        } else {
-                            nu = vec4(&gxi[4 * k..]);
-                        }
-                        s.qadj[2 * k] = qa[0];
-                        s.qadj[2 * k + 1] = qa[1];
-                    }
-                    let cons = Cons {
-                        t,
-                        dt: one.dt,
-                        v0: one.x0[1],
-                        v_max: None,
-                        u_min: None,
-                        u_max: None,
-                        out_tol: f64::FEAS_TOL,
-                    };
-                    let ok = ok && c.adjoint(&cons, &s.act, &s.qadj, &mut s.du, &mut s.dmu);
-                    if !ok {
-                        // Nothing was written to this problem's gradients yet: they stay zero.
-                        *failed = 1;
-                        return;
-                    }
-                    // dX from x0 = 0.
-                    let mut xk = Vector4::zeros();
-                    for k in 0..t {
-                        s.dx[4 * k..4 * k + 4].copy_from_slice(xk.as_slice());
-                        if k + 1 < t {
-                            xk = one.dy(k).step(&xk, &vec2(&s.du[2 * k..]));
-                        }
-                    }
-                    s.dmu_full.fill(0.0);
-                    for (a, &j) in s.act.iter().enumerate() {
-                        s.dmu_full[j] = s.dmu[a];
-                    }
-                    one.costates(gxi, &s.dx, Some((&s.dmu_full, act)), &mut s.dlam);
+                if !s.adj.solve(&one, fac, act, stored_cond(i), gx, gu) {
+                    // Nothing was written to this problem's gradients: they stay zero.
+                    *failed = 1;
+                    return;
                 }
-                let half = 0.5;
-                let mut dl_dwb = 0.0;
-                for k in 0..t {
-                    let xk = vec4(&x[4 * k..]);
-                    let dxk = vec4(&s.dx[4 * k..]);
-                    let uk = vec2(&u[2 * k..]);
-                    let duk = vec2(&s.du[2 * k..]);
-                    for a in 0..4 {
-                        for c in 0..4 {
-                            gq[16 * k + 4 * a + c] = T::c(half * (dxk[a] * xk[c] + xk[a] * dxk[c]));
-                        }
-                        gg[4 * k + a] = T::c(dxk[a]);
-                    }
-                    for a in 0..2 {
-                        for c in 0..2 {
-                            grr[4 * k + 2 * a + c] = T::c(half * (duk[a] * uk[c] + uk[a] * duk[c]));
-                        }
-                        gh[2 * k + a] = T::c(duk[a]);
-                    }
-                    if k + 1 < t {
-                        let (l1, dl1) = (&lam[4 * (k + 1)..], &s.dlam[4 * (k + 1)..]);
-                        let ga23 = dl1[2] * xk[3] + l1[2] * dxk[3];
-                        let gb31 = dl1[3] * uk[1] + l1[3] * duk[1];
-                        gv[k] = T::c(one.dt * ga23 + one.dt / one.wb * gb31);
-                        dl_dwb -= gb31 * one.dt * one.v[k] / (one.wb * one.wb);
-                    } else {
-                        gv[k] = T::zero();
-                    }
-                }
-                *gl = T::c(dl_dwb);
-                narrow_into(gx0, &s.dlam[..4]);
+                let at = Point {
+                    x: wide(&sol.x[4 * t * i..4 * t * (i + 1)], &mut s.x),
+                    u: wide(&sol.u[2 * t * i..2 * t * (i + 1)], &mut s.u),
+                    lam: &sol.lam[4 * t * i..4 * t * (i + 1)],
+                };
+                let rows = GradRows {
+                    x0,
+                    q,
+                    r,
+                    g,
+                    h,
+                    v_ref,
+                    wheelbase,
+                };
+                input_grads(&one, &at, &s.adj, rows);
             },
         );
     Ok(gr)
+}
+
+impl<T> SolutionView<'_, T> {
+    /// Lengths for batch `b`, horizon `t` (argument names as the bindings pass them).
+    fn validate(&self, b: usize, t: usize) -> Result<()> {
+        check_len("x", self.x, &[b, t, 4], "[B, T, 4]")?;
+        check_len("u", self.u, &[b, t, 2], "[B, T, 2]")?;
+        check_len("lam", self.lam, &[b, t, 4], "[B, T, 4]")?;
+        check_len("factor", self.factor, &[b, t, FACTOR_LEN], "[B, T, 11]")?;
+        let m = num_constraints(t);
+        if !self.active.is_empty() {
+            check_len("active", self.active, &[b, m], "[B, 6T - 2]")?;
+        }
+        if !self.cond.is_empty() {
+            check_len("cond", self.cond, &[b, 4, t, t], "[B, 2T, 2T]")?;
+        }
+        if !self.status.is_empty() {
+            check_len("status", self.status, &[b], "[B]")?;
+        }
+        Ok(())
+    }
+}
+
+impl<T: Real> Grads<T> {
+    /// All-zero gradients for batch `b`, horizon `t` (sizes of validated inputs: no overflow;
+    /// allocated fallibly all the same).
+    fn zeros(b: usize, t: usize) -> Result<Self> {
+        let z = |n: usize| try_filled(n, T::zero(), "gradients");
+        Ok(Grads {
+            x0: z(b * 4)?,
+            q: z(b * t * 16)?,
+            r: z(b * t * 4)?,
+            g: z(b * t * 4)?,
+            h: z(b * t * 2)?,
+            v_ref: z(b * t)?,
+            wheelbase: z(b)?,
+            adjoint_failed: try_filled(b, 0u8, "adjoint_failed")?,
+        })
+    }
+}
+
+/// One problem's forward solution in f64: `X [T, 4]`, `U [T, 2]`, costates `λ [T, 4]`.
+struct Point<'a> {
+    x: &'a [f64],
+    u: &'a [f64],
+    lam: &'a [f64],
+}
+
+/// One problem's rows of [`Grads`].
+struct GradRows<'a, T> {
+    x0: &'a mut [T],
+    q: &'a mut [T],
+    r: &'a mut [T],
+    g: &'a mut [T],
+    h: &'a mut [T],
+    v_ref: &'a mut [T],
+    wheelbase: &'a mut T,
+}
+
+/// The adjoint solve of one problem (f64, per-task work arrays of one problem's size): `dx`,
+/// `du`, `dlam` solve the KKT system at the solution (`x0 = 0`, the incoming gradients as linear
+/// terms, the final active set as homogeneous equalities); `dmu` are the active bounds'
+/// multipliers.
+struct Adjoint {
+    dx: Vec<f64>,
+    du: Vec<f64>,
+    dlam: Vec<f64>,
+    qadj: Vec<f64>,
+    dmu: Vec<f64>,
+    dmu_full: Vec<f64>,
+    act: Vec<usize>,
+    cond: Option<Condensed<f64>>,
+}
+
+impl Adjoint {
+    fn new(t: usize, m: usize) -> Self {
+        Adjoint {
+            dx: vec![0.0; 4 * t],
+            du: vec![0.0; 2 * t],
+            dlam: vec![0.0; 4 * t],
+            qadj: vec![0.0; 2 * t],
+            dmu: vec![0.0; 2 * t + 1],
+            dmu_full: vec![0.0; m],
+            act: Vec::with_capacity(m),
+            cond: None,
+        }
+    }
+
+    /// Solves for `(dX, dU, dλ)` of problem `one` with the incoming gradients `gx [T, 4]`,
+    /// `gu [T, 2]`: with the Riccati factor `fac` when no bound is active (`act` all zero or
+    /// empty), else on the condensed QP at the active set, with the stored Cholesky factor
+    /// `stored_cond` or one re-formed here. False if the adjoint system is singular (or the
+    /// re-formed Hessian not positive definite).
+    fn solve(
+        &mut self,
+        one: &One<'_, f64>,
+        fac: &[f64],
+        act: &[u8],
+        stored_cond: Option<&[f64]>,
+        gx: &[f64],
+        gu: &[f64],
+    ) -> bool {
+        self.act.clear();
+        self.act.extend((0..act.len()).filter(|&j| act[j] != 0));
+        if self.act.is_empty() {
+            one.linear_solve(fac, Vector4::zeros(), gx, gu, &mut self.dx, &mut self.du);
+            one.costates(gx, &self.dx, None, &mut self.dlam);
+            return true;
+        }
+        self.solve_active(one, act, stored_cond, gx, gu)
+    }
+
+    /// [`Adjoint::solve`] at a non-empty active set (`self.act`).
+    fn solve_active(
+        &mut self,
+        one: &One<'_, f64>,
+        act: &[u8],
+        stored_cond: Option<&[f64]>,
+        gx: &[f64],
+        gu: &[f64],
+    ) -> bool {
+        let t = one.t;
+        let c = self.cond.get_or_insert_with(|| Condensed::new(t));
+        let ok = match stored_cond {
+            Some(factor) => {
+                c.set_factor(factor);
+                true
+            }
+            None => {
+                one.load_condensed(c);
+                c.build(one.x0, one.g, one.h)
+            }
+        };
+        one.adjoint_linear_term(gx, gu, &mut self.qadj);
+        let cons = Cons {
+            t,
+            dt: one.dt,
+            v0: one.x0[1],
+            v_max: None,
+            u_min: None,
+            u_max: None,
+            out_tol: f64::FEAS_TOL,
+        };
+        if !(ok && c.adjoint(&cons, &self.act, &self.qadj, &mut self.du, &mut self.dmu)) {
+            return false;
+        }
+        one.rollout_from(Vector4::zeros(), &self.du, &mut self.dx);
+        self.dmu_full.fill(0.0);
+        for (a, &j) in self.act.iter().enumerate() {
+            self.dmu_full[j] = self.dmu[a];
+        }
+        one.costates(gx, &self.dx, Some((&self.dmu_full, act)), &mut self.dlam);
+        true
+    }
+}
+
+/// The gradients of one problem's inputs from its solution `at` and its adjoint `adj`:
+/// `∂L/∂Q_k = ½(dX_k X_kᵀ + X_k dX_kᵀ)`, `∂L/∂R_k` likewise in U, `∂L/∂g_k = dX_k`,
+/// `∂L/∂h_k = dU_k`, `∂L/∂x0 = dλ_0`, and v_ref and the wheelbase through `A_k[2,3]` and
+/// `B_k[3,1]` by the multiplier chain rule (module docs); rounded into `T` once.
+fn input_grads<T: Real>(one: &One<'_, f64>, at: &Point<'_>, adj: &Adjoint, out: GradRows<'_, T>) {
+    let t = one.t;
+    let Point { x, u, lam } = *at;
+    let GradRows {
+        x0: gx0,
+        q: gq,
+        r: grr,
+        g: gg,
+        h: gh,
+        v_ref: gv,
+        wheelbase: gl,
+    } = out;
+    let half = 0.5;
+    let mut dl_dwb = 0.0;
+    for k in 0..t {
+        let xk = vec4(&x[4 * k..]);
+        let dxk = vec4(&adj.dx[4 * k..]);
+        let uk = vec2(&u[2 * k..]);
+        let duk = vec2(&adj.du[2 * k..]);
+        for a in 0..4 {
+            for c in 0..4 {
+                gq[16 * k + 4 * a + c] = T::c(half * (dxk[a] * xk[c] + xk[a] * dxk[c]));
+            }
+            gg[4 * k + a] = T::c(dxk[a]);
+        }
+        for a in 0..2 {
+            for c in 0..2 {
+                grr[4 * k + 2 * a + c] = T::c(half * (duk[a] * uk[c] + uk[a] * duk[c]));
+            }
+            gh[2 * k + a] = T::c(duk[a]);
+        }
+        if k + 1 < t {
+            let (l1, dl1) = (&lam[4 * (k + 1)..], &adj.dlam[4 * (k + 1)..]);
+            let ga23 = dl1[2] * xk[3] + l1[2] * dxk[3];
+            let gb31 = dl1[3] * uk[1] + l1[3] * duk[1];
+            gv[k] = T::c(one.dt * ga23 + one.dt / one.wb * gb31);
+            dl_dwb -= gb31 * one.dt * one.v[k] / (one.wb * one.wb);
+        } else {
+            gv[k] = T::zero();
+        }
+    }
+    *gl = T::c(dl_dwb);
+    narrow_into(gx0, &adj.dlam[..4]);
 }
 
 /// Is slot `j` of horizon `t` a speed bound (used by tests and bindings to describe the layout)?

@@ -467,7 +467,7 @@ fn bad_input_is_an_error() {
     };
     assert!(matches!(
         solve(&p, None),
-        Err(Error::InvalidArgument { arg: "Q", .. })
+        Err(Error::NonFinite { arg: "Q", .. })
     ));
     for pos in [0, 9, q.len() - 1] {
         let mut q = d.q.clone();
