@@ -55,7 +55,7 @@ def test_risk_map_rows_are_distributions_in_mask_order():
     feat = torch.randn(2, 8, *SMALL.shape)
     xy = torch.tensor([[[0.0, 0.0], [5.0, 2.0], [-3.0, 1.0]], [[1.0, -1.0], [9.0, 9.0], [2, 3]]])
     mask = torch.tensor([[True, True, False], [True, False, True]])
-    f_r, w_r = rm(feat, xy, mask)
+    f_r, w_r, _ = rm(feat, xy, mask)
     assert f_r.shape == (4, 8) and w_r.shape == (4, SMALL.height * SMALL.width)
     assert float(w_r.detach().min()) >= 0
     torch.testing.assert_close(w_r.sum(1), torch.ones(4), atol=1e-5, rtol=0)
@@ -63,9 +63,9 @@ def test_risk_map_rows_are_distributions_in_mask_order():
     xy2 = xy.clone()
     xy2[0, 2] = torch.tensor([7.0, -7.0])
     xy2[1, 1] = torch.tensor([-9.0, 0.0])
-    f2, w2 = rm(feat, xy2, mask)
+    f2, w2, _ = rm(feat, xy2, mask)
     torch.testing.assert_close(f2, f_r)
-    one_f, one_w = rm(feat[1:], xy[1:, 2:], torch.tensor([[True]]))
+    one_f, one_w, _ = rm(feat[1:], xy[1:, 2:], torch.tensor([[True]]))
     torch.testing.assert_close(one_f[0], f_r[3], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(one_w[0], w_r[3], atol=1e-6, rtol=1e-5)
 
@@ -93,15 +93,15 @@ def test_risk_map_shifts_toward_a_vehicle_in_the_ego_path():
     placed = _paint(SMALL, 1, c, [[ego, (10.0, 0.0, 1.0)]])
     mask = torch.tensor([[True]])
     xy = torch.zeros(1, 1, 2)
-    _, w0 = rm(empty, xy, mask)
-    _, w1 = rm(placed, xy, mask)
+    _, w0, _ = rm(empty, xy, mask)
+    _, w1, _ = rm(placed, xy, mask)
     near = (cell_centres(SMALL) - torch.tensor([10.0, 0.0])).norm(dim=-1) < 3.0
     m0, m1 = float(w0[0, near].sum().detach()), float(w1[0, near].sum().detach())
     torch.testing.assert_close(w1.sum(1), torch.ones(1), atol=1e-5, rtol=0)
     assert m0 < 0.05 and m1 > 0.3, (m0, m1)
     # The risk feature carries it too: the attended occupancy (channel 0) went up.
-    f0, _ = rm(empty, xy, mask)
-    f1, _ = rm(placed, xy, mask)
+    f0, _, _ = rm(empty, xy, mask)
+    f1, _, _ = rm(placed, xy, mask)
     assert not torch.allclose(f0, f1)
 
 
@@ -143,7 +143,7 @@ def test_untrained_planner_is_close_to_constant_velocity():
     m = batch["veh_mask"]
     torch.manual_seed(0)
     rm, cm, pl = RiskMap(32, 4, grid), CostMap(32), MPCPlanner(cfg.model)
-    f_r, _ = rm(torch.randn(2, 32, *grid.shape), batch["veh_pose"][..., :2], m)
+    f_r, _, _ = rm(torch.randn(2, 32, *grid.shape), batch["veh_pose"][..., :2], m)
     out = pl(cm(f_r), batch["veh_speed"][m], batch["veh_size"][m])
     assert out["plan"].shape == (int(m.sum()), 6, 3)
     assert out["X"].shape == (int(m.sum()), 7, 4) and out["U"].shape == (int(m.sum()), 7, 2)
@@ -202,7 +202,7 @@ def _tiny_pipeline(dtype):
 
     def loss():
         f = enc(x)
-        f_r, _ = rm(f, batch["veh_pose"][..., :2], batch["veh_mask"])
+        f_r, _, _ = rm(f, batch["veh_pose"][..., :2], batch["veh_mask"])
         out = pl(cm(f_r), batch["veh_speed"][0], batch["veh_size"][0])
         return planning_loss(out["plan"], batch)["plan"]
 
@@ -299,14 +299,14 @@ def test_short_stage2_run_beats_constant_velocity():
     speed, size = batch["veh_speed"][m], batch["veh_size"][m]
     ade_cv = ade(constant_velocity_plan(speed)[..., :2], gt)
     for _ in range(80):
-        f_r, _ = rm(feat, batch["veh_pose"][..., :2], m)
+        f_r, _, _ = rm(feat, batch["veh_pose"][..., :2], m)
         out = pl(cm(f_r), speed, size)
         loss = planning_loss(out["plan"], batch, cfg.model)["plan"]
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad():
-        f_r, _ = rm(feat, batch["veh_pose"][..., :2], m)
+        f_r, _, _ = rm(feat, batch["veh_pose"][..., :2], m)
         plan = pl(cm(f_r), speed, size)["plan"]
     ade_plan = ade(plan[..., :2], gt)
     print(f"stage-2 run: ADE {ade_plan:.3f} m vs constant velocity {ade_cv:.3f} m")
@@ -465,7 +465,7 @@ class _TinyModel(nn.Module):
     def forward(self, batch):
         m = batch["veh_mask"]
         feat = torch.ones(m.shape[0], 8, *self.risk_map.grid.shape)
-        f_r, w_r = self.risk_map(feat, batch["veh_pose"][..., :2], m)
+        f_r, w_r, _ = self.risk_map(feat, batch["veh_pose"][..., :2], m)
         cost = self.cost_map(f_r)
         out = self.planner(cost, batch["veh_speed"][m], batch["veh_size"][m])
         return {"plan": out["plan"], "risk_map": w_r, "cost": cost}

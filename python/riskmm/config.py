@@ -34,7 +34,9 @@ from riskmm.frames import RAW_DT
 from riskmm.grid import BevGrid
 
 FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
-PLANNER_KINDS = ("mpc", "cnn", "modular")
+PLANNER_KINDS = ("mpc", "cnn", "cnn_residual", "modular")
+RISK_FEATURES = ("residual", "attention")
+COST_PARAMS = ("absolute", "residual")
 MPH = 0.44704  # m/s
 COMM_RANGE = 50.0  # metres (DESIGN §2)
 # Class groups of V2XPnP's obj_type (riskmm.data.class_of); gt_classes index into this.
@@ -212,14 +214,50 @@ class ModelConfig:
     u_min: tuple[float, float] | None = None  # optional control bounds (a m/s², δ rad)
     u_max: tuple[float, float] | None = None
     relinearize: bool = False  # re-solve once around the solved speeds
+    # ops.mpc_solve's backend: "auto" (Rust on CPU; on CUDA ops.mpc.AUTO_DEVICE_BACKEND, the
+    # faster of a host round trip through Rust and the torch twin per benches/gpu.py), "rust"
+    # (on CUDA: the round trip) or "torch" (the twin on the model's device).
+    mpc_backend: str = "auto"
     plan_weight: float = 1.0
     collision_penalty: float = 0.0  # > 0: RiskMM* (safety-reinforced)
+    # --- levers that make the planner read the risk map (issue 15; paper config: all off) ---
+    # Every planner (MPC cost map, CNN baselines) also reads each vehicle's route command
+    # (left / straight / right, from its recorded future's end point: riskmm.batch.route_command)
+    # and its current speed.
+    route_command: bool = False
+    # F_r = LayerNorm(F_v + attention) ("residual", the paper) or LayerNorm(attention) alone
+    # ("attention"): then everything the cost map knows of the scene went through W_r.
+    risk_feature: str = "residual"
+    # The cost map also reads where the vehicle looks: the W_r-weighted mean of features of each
+    # cell's position in the vehicle's own frame (distance ahead / to the side).
+    risk_geometry: bool = False
+    # Weight of an auxiliary loss on W_r: cross-entropy against the uniform distribution over
+    # each vehicle's conflict cells (the cells near road users that come within 10 m of its GT
+    # path; DESIGN §4 risk_lift). 0: W_r is learned from planning alone (the paper).
+    risk_supervision: float = 0.0
+    # "absolute": g, h as the MLP gives them (the paper); "residual": g = -Q (x_cv + Δ), the MLP's
+    # g outputs are offsets Δ (m, m/s, m, rad; scaled by cost_scale) from the constant-velocity
+    # state x_cv, so the untrained planner is constant velocity and learning acts on the offsets.
+    cost_param: str = "absolute"
+    cost_scale: float = 1.0
 
     def __post_init__(self):
         if self.fusion not in FUSION_KINDS:
             raise ValueError(f"fusion: expected one of {FUSION_KINDS}, got {self.fusion!r}")
         if self.planner not in PLANNER_KINDS:
             raise ValueError(f"planner: expected one of {PLANNER_KINDS}, got {self.planner!r}")
+        if self.mpc_backend not in ("auto", "rust", "torch"):
+            raise ValueError(
+                f"mpc_backend: expected 'auto', 'rust' or 'torch', got {self.mpc_backend!r}"
+            )
+        if self.risk_feature not in RISK_FEATURES:
+            raise ValueError(
+                f"risk_feature: expected one of {RISK_FEATURES}, got {self.risk_feature!r}"
+            )
+        if self.cost_param not in COST_PARAMS:
+            raise ValueError(f"cost_param: expected one of {COST_PARAMS}, got {self.cost_param!r}")
+        _check_real("risk_supervision", self.risk_supervision, 0.0)
+        _check_real("cost_scale", self.cost_scale, 0.0, strict=True)
         if self.share_dtype not in ("float16", "float32"):
             raise ValueError(
                 f"share_dtype: expected 'float16' or 'float32', got {self.share_dtype!r}"
@@ -315,10 +353,49 @@ class TrainConfig:
     num_threads: int | None = None  # torch threads (None: torch's default)
     num_workers: int = 0  # DataLoader workers; 0 with samples in memory (in_memory)
     in_memory: bool = False  # build every sample once and train from memory
+    # Stage 2 with scenario awareness frozen (pillars ... map encoder, detection and prediction
+    # heads: eval mode, no gradients), as the paper's Table II compares planners on identical
+    # perception; with feature_cache also F_p of every training sample is computed once (exact:
+    # frozen modules in eval mode give the same F_p for the same sample).
+    freeze_perception: bool = False
+    feature_cache: bool = False
+    # Every eval_every optimiser steps (and at each stage end; 0 = off) rank 0 evaluates the
+    # validate split and keeps checkpoints/best.pt by select_metric (riskmm.engine.loop).
+    eval_every: int = 0
+    select_metric: str = "ade"
+
+    #: The metrics ``select_metric`` may name and which way is better: -1 lower, +1 higher.
+    #: (``cr_gt`` does not depend on the model and ``risk_entropy`` has no better side.)
+    SELECT_DIRECTION: typing.ClassVar[dict[str, int]] = {
+        "ade": -1,
+        "cr": -1,
+        "box_collision_rate": -1,
+        "latency_ms": -1,
+        "bits_per_frame": -1,
+        "ap@0.3": 1,
+        "ap@0.5": 1,
+        "ap@0.7": 1,
+        "epa": 1,
+        "occupancy_auc": 1,
+        "soft_iou": 1,
+        "risk_lift": 1,
+    }
 
     def __post_init__(self):
-        for name in ("steps_stage1", "steps_stage2", "warmup_steps", "num_workers", "seed"):
+        for name in (
+            "steps_stage1",
+            "steps_stage2",
+            "warmup_steps",
+            "num_workers",
+            "seed",
+            "eval_every",
+        ):
             _check_int(name, getattr(self, name), 0)
+        if self.select_metric not in self.SELECT_DIRECTION:
+            raise ValueError(
+                f"select_metric: one of {', '.join(self.SELECT_DIRECTION)}, got "
+                f"{self.select_metric!r}"
+            )
         for name in ("batch_size", "checkpoint_every"):
             _check_int(name, getattr(self, name), 1)
         for name in ("epochs_stage1", "epochs_stage2", "num_threads"):

@@ -1,25 +1,34 @@
 """``riskmm demo``: the whole study on synthetic scenes, one command (README's first command).
 
-1. Synthesise a V2X set under ``DIR/data`` (small LiDARs, 16 beams × 512 azimuths, for speed),
-   or reuse it: ``DIR/data/.riskmm_demo.json`` records the synth options, and a set with the same
-   options is kept between runs.
-2. Build every train and test sample once, in memory (shared by the three models).
-3. Train ``riskmm`` (stage 1 then stage 2, the shipped ``demo`` config), ``ego_only``
-   (``model.fusion = none``: the ego's LiDAR alone; both stages) and ``cnn_planner``
-   (``model.planner = cnn``: no risk map, no MPC) with the same steps and data order, under
-   ``DIR/runs/<name>``. The CNN planner's stage 1 would train the same perception on the same
-   objective as riskmm's, so it starts stage 2 from riskmm's ``stage1.pt`` instead (the
-   comparison then isolates the planner, and the demo saves a stage).
-4. Evaluate all on the held-out ``test`` split, with the constant-velocity and GT-trajectory
-   references (:mod:`riskmm.evaluate`), and the robustness sweep of ``riskmm`` and ``ego_only``.
-5. Write ``DIR/report.md`` (the table, the figures inline, how to read each), ``DIR/report.json``
-   = ``{"rows": {name: {metric: value}}, "ordering": ..., "timing_s": ..., "settings": ...}``
-   and ``DIR/figures/*.png``.
+1. Synthesise a V2X set under ``DIR/data`` (small LiDARs, 16 beams × 512 azimuths, for speed;
+   the test scenes also with their raw 10 Hz frames, so communication delay is real), or reuse
+   it: ``DIR/data/.riskmm_demo.json`` records the synth options, and a set with the same options
+   is kept between runs.
+2. Build every train and test sample once, in memory (shared by all models).
+3. Train, under ``DIR/runs/<name>`` (the shipped ``demo`` config; what it turns on is listed in
+   the report):
 
-``--quick`` (for CI, ≤ 3 minutes on 2 cores) uses fewer, shorter scenes, a handful of steps and a
-one-point sweep; its numbers only show that everything runs. The report states whether the
-expected ordering (riskmm beats ego_only on AP@0.5 and EPA; riskmm's ADE beats cnn_planner and
-constant velocity) held in this run; rows are never dropped.
+   * ``riskmm``: stage 1 (scenario awareness), then stage 2 with that perception frozen
+     (``train.freeze_perception``; F_p of every sample computed once);
+   * ``ego_only`` (``model.fusion = none``: the ego's LiDAR alone): both stages likewise;
+   * ``riskmm_star`` (RiskMM* of Table I: the collision penalty on), ``cnn_planner`` (Table II:
+     direct regression of the plan from F_p, no risk map, no MPC) and ``cnn_residual`` (a CNN
+     correcting the constant-velocity rollout, a stronger extra baseline): stage 2 only, on
+     riskmm's frozen ``stage1.pt`` perception, so the planners are compared on one perception
+     as in the paper's Table II; the planner rows also train with ``planner_seeds`` further
+     seeds (the table's row is the first seed, the others are listed).
+4. Evaluate all on the held-out ``test`` split with 95 % bootstrap intervals over the test
+   scenes (:mod:`riskmm.engine.evaluation`), the constant-velocity and GT-trajectory references,
+   riskmm with its risk map replaced by a uniform one (does the plan depend on the map?), and the
+   robustness sweep (paper Fig. 5) of riskmm and ego_only.
+5. Decide each expected ordering by a paired bootstrap of the difference (the same resampled
+   scenes for both rows; :mod:`riskmm.report.demo_report`): "held" only when its interval
+   excludes 0, else "not shown" with the numbers.
+6. Write ``DIR/report.md``, ``DIR/report.json`` (``rows``, ``ci95``, ``ordering``, ``seeds``,
+   ``ablation``, ``sweep``, ``timing_s``, ``settings``) and ``DIR/figures/*.png``.
+
+``--quick`` (for CI, a few minutes on 2 cores) uses fewer, shorter scenes, a handful of steps, a
+one-point sweep and 50 bootstrap resamples; its numbers only show that everything runs.
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,11 +46,15 @@ import numpy as np
 from riskmm.config import Config, load_config
 
 MARKER = ".riskmm_demo.json"
+#: name -> (config overrides, warm start from riskmm's stage1.pt and train stage 2 only)
 VARIANTS = {
-    "riskmm": [],
-    "ego_only": ["model.fusion=none"],
-    "cnn_planner": ["model.planner=cnn"],
+    "riskmm": ((), False),
+    "ego_only": (("model.fusion=none",), False),
+    "riskmm_star": (("model.collision_penalty=1.0",), True),
+    "cnn_planner": (("model.planner=cnn",), True),
+    "cnn_residual": (("model.planner=cnn_residual",), True),
 }
+PLANNER_ROWS = ("riskmm", "riskmm_star", "cnn_planner", "cnn_residual")
 
 
 @dataclass(frozen=True)
@@ -54,40 +67,39 @@ class DemoSettings:
     beams: int
     azimuths: int
     split: tuple[float, float, float]
-    overrides: tuple[str, ...]  # config overrides for all three models
+    raw_splits: tuple[str, ...]  # splits synthesised with their raw 10 Hz frames too
+    overrides: tuple[str, ...]  # config overrides for all models
     sweep: dict  # data key -> values
-    sweep_models: tuple[str, ...]
     viz_samples: int
     eval_samples: int | None  # test samples evaluated (evenly spaced); None = all
+    n_boot: int  # bootstrap resamples for the intervals
+    planner_seeds: tuple[int, ...] = field(default=())  # extra seeds of the planner rows
 
 
 FULL = DemoSettings(
-    # 10 scenes (7 for training) overfit: riskmm's planner beat constant velocity on the train
-    # split (ADE 1.18 vs 1.99 m) but not on the test split (3.05 vs 2.59 m). More scenes cost
-    # little here (synthesis ~2.5 s and sample building ~0.6 s per scene; the steps are fixed).
+    # 10 scenes (7 for training) overfit the planner; 30 cost little more (synthesis ~2.5 s and
+    # sample building ~0.6 s per scene).
     scenes=30,
     duration_s=10.0,
     warmup_s=5.0,
     beams=16,
     azimuths=512,
     split=(0.7, 0.0, 0.3),
-    # Steps: with the prediction loss as a distance (m), 300 stage-1 steps of batch 2 took 394 s
-    # here (1.3 s a step, machine loaded by other jobs; ~0.6-0.8 s quiet) and reached AP@0.5 0.12 /
-    # AP@0.3 0.25 on the test split; 120 + 120 steps of batch 1 under the old squared prediction
-    # loss had left AP at 0. 300 + 200 steps per model is what ~20 minutes allow on a quiet
-    # 2-core machine (cnn_planner reuses riskmm's stage 1); a loaded one takes longer.
+    raw_splits=("test",),
     overrides=(
         "train.steps_stage1=300",
-        "train.steps_stage2=200",
         "train.batch_size=2",
         "train.checkpoint_every=100",
     ),
-    sweep={"pos_noise_std": (1.0,), "heading_noise_std": (1.0,), "delay_ms": (500.0,)},
-    sweep_models=("riskmm",),
+    sweep={
+        "pos_noise_std": (0.2, 0.6, 1.0),
+        "heading_noise_std": (0.2, 0.6, 1.0),
+        "delay_ms": (100.0, 300.0, 500.0),
+    },
     viz_samples=2,
-    # The whole test split (126 samples from 9 scenes): 24 evenly spaced samples cost ~2 minutes
-    # less but left AP differences of a few hundredths between the rows inside the noise.
     eval_samples=None,
+    n_boot=1000,
+    planner_seeds=(1, 2),
 )
 QUICK = DemoSettings(
     scenes=3,
@@ -96,6 +108,7 @@ QUICK = DemoSettings(
     beams=16,
     azimuths=512,
     split=(0.67, 0.0, 0.33),
+    raw_splits=("test",),
     overrides=(
         "train.steps_stage1=2",
         "train.steps_stage2=2",
@@ -103,9 +116,10 @@ QUICK = DemoSettings(
         "train.checkpoint_every=100",
     ),
     sweep={"pos_noise_std": (1.0,), "heading_noise_std": (1.0,), "delay_ms": (500.0,)},
-    sweep_models=("riskmm",),
     viz_samples=1,
     eval_samples=3,
+    n_boot=50,
+    planner_seeds=(),
 )
 
 
@@ -121,6 +135,7 @@ def synth_options(s: DemoSettings, seed: int) -> dict:
         "beams": s.beams,
         "azimuths": s.azimuths,
         "split": list(s.split),
+        "raw_splits": list(s.raw_splits),
     }
 
 
@@ -143,7 +158,9 @@ def ensure_data(
             pass
     if root.exists():
         shutil.rmtree(root)  # ours (DIR/data is the demo's own cache folder)
-    cfg = SynthConfig(duration_s=s.duration_s, warmup_s=s.warmup_s, split=s.split)
+    cfg = SynthConfig(
+        duration_s=s.duration_s, warmup_s=s.warmup_s, split=s.split, raw_splits=s.raw_splits
+    )
     cfg = replace(
         cfg,
         cav_lidar=replace(cfg.cav_lidar, beams=s.beams, azimuths=s.azimuths),
@@ -168,19 +185,12 @@ def run_demo(
     from torch.utils.data import Subset
 
     from riskmm.data import V2XSampleDataset
-    from riskmm.engine import (
-        METRICS,
-        SampleSource,
-        evaluate,
-        load_split,
-        setup_distributed,
-        sweep,
-        train,
-    )
+    from riskmm.engine import SampleSource, evaluate, load_split, setup_distributed, sweep, train
+    from riskmm.engine.evaluation import METRICS
+    from riskmm.engine.loop import FeatureCache
     from riskmm.errors import DataError
     from riskmm.models import build_model
-    from riskmm.report.demo_report import ordering as expected_ordering
-    from riskmm.report.demo_report import report_md
+    from riskmm.report.demo_report import expected_orderings, report_md
     from riskmm.report.figures import loss_figure, plot_sweep, render
     from riskmm.report.tables import json_safe, markdown_table
 
@@ -189,7 +199,10 @@ def run_demo(
     s = QUICK if quick else FULL
     out = Path(out)
     figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
+    try:
+        figures.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OSError(e.errno, f"--out: cannot create {figures}: {e.strerror}") from None
     timing: dict[str, float] = {}
     t_all = time.perf_counter()
 
@@ -197,12 +210,15 @@ def run_demo(
         if progress:
             print(f"[demo] {msg}", file=sys.stderr, flush=True)
 
+    def config(extra=(), seed_=seed) -> Config:
+        return load_config("demo", [*s.overrides, f"train.seed={seed_}", *overrides, *extra])
+
     t = time.perf_counter()
     made = ensure_data(out / "data", s, seed, progress)
     timing["synth"] = time.perf_counter() - t
     say(("synthesised" if made else "reusing") + f" {s.scenes} scenes under {out / 'data'}")
 
-    base = load_config("demo", [*s.overrides, f"train.seed={seed}", *overrides])
+    base = config()
     torch.set_num_threads(base.train.num_threads or max(1, min(2, os.cpu_count() or 1)))
     t = time.perf_counter()
     try:
@@ -220,23 +236,19 @@ def run_demo(
     say(f"{len(train_src)} train and {len(test_src)} test samples in memory")
 
     rows: dict[str, dict] = {}
-    models, runs, results = {}, {}, {}
-    for name, extra in VARIANTS.items():
-        cfg = load_config("demo", [*s.overrides, f"train.seed={seed}", *overrides, *extra])
-        run = out / "runs" / name
+    ci: dict[str, dict] = {}
+    boots: dict[str, dict] = {}
+    models, runs, results, seeds = {}, {}, {}, {}
+    train_cache = FeatureCache()  # riskmm's frozen perception, shared by the planner rows
+    test_perception: dict = {}  # likewise on the test split
+    stage1 = None
+
+    def train_one(name, extra, warm, seed_, run):
+        cfg = config([*extra, *(["train.steps_stage1=0"] if warm else [])], seed_)
         if run.exists():
             shutil.rmtree(run)
-        init = None
-        if name == "cnn_planner":
-            # Same perception and stage-1 objective as riskmm: start stage 2 from its stage 1.
-            cfg = load_config(
-                "demo",
-                [*s.overrides, f"train.seed={seed}", *overrides, *extra, "train.steps_stage1=0"],
-            )
-            init = torch.load(runs["riskmm"] / "checkpoints" / "stage1.pt", weights_only=True)
-            init = init["model"]
-        say(f"training {name} ({cfg.train.steps_stage1} + {cfg.train.steps_stage2} steps)")
-        t = time.perf_counter()
+        say(f"training {name} (seed {seed_}: {cfg.train.steps_stage1} + {cfg.train.steps_stage2})")
+        shared = not (name == "ego_only")
         res = train(
             cfg,
             run,
@@ -244,23 +256,86 @@ def run_demo(
             dist=dist,
             model_factory=model_factory,
             progress=progress,
-            init_state=init,
+            init_state=stage1 if warm else None,
+            feature_cache=train_cache if shared else None,
         )
-        timing[f"train_{name}"] = time.perf_counter() - t
+        return cfg, res
+
+    for name, (extra, warm) in VARIANTS.items():
         t = time.perf_counter()
+        cfg, res = train_one(name, extra, warm, seed, out / "runs" / name)
+        timing[f"train_{name}"] = time.perf_counter() - t
+        if name == "riskmm":
+            ck = torch.load(out / "runs" / name / "checkpoints" / "stage1.pt", weights_only=True)
+            stage1 = ck["model"]
+        t = time.perf_counter()
+        shared = name in ("riskmm_star", "cnn_planner", "cnn_residual")
         r = evaluate(
-            res.model, test_src, cfg, device=dist.device, progress=progress, desc=f"eval {name}"
+            res.model,
+            test_src,
+            cfg,
+            device=dist.device,
+            progress=progress,
+            desc=f"eval {name}",
+            n_boot=s.n_boot,
+            perception=test_perception if shared else None,
         )
         timing[f"eval_{name}"] = time.perf_counter() - t
-        rows[name] = r["metrics"]
+        rows[name], ci[name], boots[name] = r["metrics"], r["ci95"], r["bootstrap"]["metrics"]
         results[name] = r
-        models[name], runs[name] = res.model, run
-    rows["constant_velocity"] = results["riskmm"]["references"]["constant_velocity"]
-    rows["gt_trajectory"] = results["riskmm"]["references"]["gt_trajectory"]
+        models[name], runs[name] = res.model, out / "runs" / name
+        if name in PLANNER_ROWS and s.planner_seeds:
+            seeds[name] = {str(seed): _seed_row(r["metrics"])}
+            for extra_seed in s.planner_seeds:
+                t = time.perf_counter()
+                run = out / "runs" / f"{name}_seed{extra_seed}"
+                # every seed of every planner row starts from the same frozen perception
+                cfg_s, res_s = train_one(name, extra, True, extra_seed, run)
+                r_s = evaluate(
+                    res_s.model,
+                    test_src,
+                    cfg_s,
+                    device=dist.device,
+                    n_boot=0,
+                    perception=test_perception,
+                )
+                seeds[name][str(extra_seed)] = _seed_row(r_s["metrics"])
+                timing[f"seeds_{name}"] = timing.get(f"seeds_{name}", 0.0) + (
+                    time.perf_counter() - t
+                )
+    ref = results["riskmm"]
+    rows["constant_velocity"] = ref["references"]["constant_velocity"]
+    rows["gt_trajectory"] = ref["references"]["gt_trajectory"]
+    ci["constant_velocity"] = ref["references_ci95"]["constant_velocity"]
+    ci["gt_trajectory"] = ref["references_ci95"]["gt_trajectory"]
+    boots["constant_velocity"] = ref["bootstrap"]["constant_velocity"]
+    boots["gt_trajectory"] = ref["bootstrap"]["gt_trajectory"]
+
+    # Does the plan depend on the map? riskmm with W_r replaced by the uniform map.
+    t = time.perf_counter()
+    uni = evaluate(
+        models["riskmm"],
+        test_src,
+        base,
+        device=dist.device,
+        n_boot=s.n_boot,
+        risk_override="uniform",
+        perception=test_perception,
+    )
+    timing["eval_uniform_map"] = time.perf_counter() - t
+    rows["riskmm_uniform_map"] = {k: uni["metrics"][k] for k in ("ade", "cr", "risk_lift")}
+    boots["riskmm_uniform_map"] = uni["bootstrap"]["metrics"]
+    ablation = {
+        "uniform_risk_map": {
+            "ade": uni["metrics"]["ade"],
+            "ade_learned_map": rows["riskmm"]["ade"],
+            "ci95": uni["ci95"]["ade"],
+        }
+    }
 
     # Figures: losses, Fig. 3 / Fig. 4 for a few test samples, robustness curves.
     figs: dict[str, str] = {}
-    loss_figure(runs, figures / "losses.png")
+    loss_figure({k: runs[k] for k in VARIANTS}, figures / "losses.png")
     figs["losses"] = "figures/losses.png"
     n_viz = min(s.viz_samples, len(test_src))
     picks = np.linspace(0, len(test_src) - 1, n_viz).round().astype(int).tolist()
@@ -274,19 +349,30 @@ def run_demo(
             Subset(V2XSampleDataset(out / "data", "test", c.data), keep), in_memory=False
         )
 
+    # ego_only encodes the ego's LiDAR alone: pose noise on the other agents never reaches it
+    # (its rows on the noise axes are its clean row, exactly); a delay can change which agents'
+    # labels make the GT, so it is evaluated on the delay axis.
     sw = sweep(
-        {k: models[k] for k in s.sweep_models}, make_source, base, grid=s.sweep, device=dist.device
+        {"riskmm": models["riskmm"], "ego_only": models["ego_only"]},
+        make_source,
+        base,
+        grid=s.sweep,
+        device=dist.device,
+        only={"ego_only": ("delay_ms",)},
+        clean={"riskmm": rows["riskmm"], "ego_only": rows["ego_only"]},
     )
     timing["sweep"] = time.perf_counter() - t
-    # ego_only reads the ego alone, whose pose is never perturbed: its clean row is its curve.
-    plot_sweep(sw, figures / "robustness.png", references={"ego_only": rows["ego_only"]})
+    plot_sweep(sw, figures / "robustness.png")
     figs["robustness"] = "figures/robustness.png"
     timing["total"] = time.perf_counter() - t_all
 
-    ordering = expected_ordering(rows)
+    ordering = expected_orderings(rows, boots)
     report = {
         "rows": rows,
+        "ci95": ci,
         "ordering": ordering,
+        "seeds": seeds,
+        "ablation": ablation,
         "timing_s": timing,
         "figures": figs,
         "sweep": sw,
@@ -297,12 +383,34 @@ def run_demo(
             "steps": [base.train.steps_stage1, base.train.steps_stage2],
             "train_samples": len(train_src),
             "test_samples": len(test_src),
+            "test_scenes": ref["meta"]["scenes"],
+            "bootstrap_resamples": s.n_boot,
+            "levers": _levers(base),
+            "planner_seeds": [seed, *s.planner_seeds] if s.planner_seeds else [seed],
         },
     }
     (out / "report.json").write_text(json.dumps(json_safe(report), indent=2))
     (out / "report.md").write_text(report_md(report, METRICS, markdown_table))
     say(f"done in {timing['total']:.0f} s: {out / 'report.md'}")
     return report
+
+
+def _seed_row(m: dict) -> dict:
+    return {k: m.get(k) for k in ("ade", "cr", "box_collision_rate", "risk_lift")}
+
+
+def _levers(cfg: Config) -> dict:
+    """The issue-15 switches of the config the demo trains with (the report lists them)."""
+    m, t = cfg.model, cfg.train
+    return {
+        "model.route_command": m.route_command,
+        "model.risk_feature": m.risk_feature,
+        "model.risk_geometry": m.risk_geometry,
+        "model.risk_supervision": m.risk_supervision,
+        "model.cost_param": m.cost_param,
+        "train.freeze_perception": t.freeze_perception,
+        "train.steps_stage2": t.steps_stage2,
+    }
 
 
 from riskmm.cli.demo import add_parser, run_cli  # noqa: E402  (the command, re-exported)

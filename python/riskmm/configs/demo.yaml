@@ -48,9 +48,23 @@ model:
   map_heads: 4
   risk_heads: 4
   cost_hidden: 64
+  # Issue 15's levers (what made the planner read the risk map; benches/RESULTS.md "planner
+  # levers" has the measurements): the route command, the residual cost parametrisation, the
+  # risk feature through the attention alone, where the map looks (geometry), and a weak
+  # supervision of W_r by the conflict cells. The paper config keeps them all off.
+  route_command: true
+  cost_param: residual
+  risk_feature: attention
+  risk_geometry: true
+  risk_supervision: 0.1
 train:
   steps_stage1: 300
-  steps_stage2: 300
+  steps_stage2: 600
+  # Stage 2 on the frozen stage-1 perception, F_p of every sample computed once: the paper's
+  # Table II compares planners on one perception, and a stage-2 step then costs the planning
+  # stage alone.
+  freeze_perception: true
+  feature_cache: true
   batch_size: 2
   lr: 2.0e-3
   checkpoint_every: 100

@@ -90,6 +90,7 @@ from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from riskmm.batch import keys as batch_keys
 from riskmm.config import SampleConfig
+from riskmm.data.index import AgentIndex, cache_enabled, index_scenarios
 from riskmm.data.raster import (
     MapSegments,
     map_cell_features,
@@ -183,18 +184,26 @@ class _AgentFrames(Mapping):
 
     Iteration and ``in`` see every timestamp with a YAML on disk that has not turned out bad;
     ``[ts]`` / ``.get(ts)`` parse it on first use. A bad YAML raises :class:`DataError`, or with
-    ``skip_bad`` is dropped (as if absent) and reported (in ``bad``, or in a warning)."""
+    ``skip_bad`` is dropped (as if absent) and reported (in ``bad``, or in a warning). With the
+    agent's ``parsed`` index (``riskmm.data.index``) nothing is parsed: ``load`` only checks for
+    the file's recorded error, and a frame is rebuilt from the index on first use."""
 
-    def __init__(self, paths: dict[int, os.PathLike], skip_bad: bool):
+    def __init__(
+        self, paths: dict[int, os.PathLike], skip_bad: bool, parsed: AgentIndex | None = None
+    ):
         self._paths = dict(sorted(paths.items()))
         self._cache: dict[int, Frame] = {}
         self._skip_bad = skip_bad
+        self._parsed = parsed
 
     def load(self, ts: int, bad: list[str] | None = None) -> None:
         if ts in self._cache or ts not in self._paths:
             return
         try:
-            self._cache[ts] = read_frame(self._paths[ts])
+            if self._parsed is None:
+                self._cache[ts] = read_frame(self._paths[ts])
+            elif (err := self._parsed.error(ts, self._paths[ts])) is not None:
+                raise DataError(err)
         except DataError as e:
             if not self._skip_bad:
                 raise
@@ -207,8 +216,10 @@ class _AgentFrames(Mapping):
     def __getitem__(self, ts: int) -> Frame:
         if ts not in self._cache:
             self.load(ts)
-            if ts not in self._cache:
+            if ts not in self._paths:
                 raise KeyError(ts)
+            if ts not in self._cache:  # a good file, from the index
+                self._cache[ts] = self._parsed.frame(ts)
         return self._cache[ts]
 
     def __contains__(self, ts: object) -> bool:
@@ -235,6 +246,10 @@ class V2XSampleDataset(Dataset):
         root: dataset root (``<root>/<split>/<scenario>/<agent>/...``).
         split: ``"train"``, ``"validate"`` or ``"test"`` (or several).
         config: :class:`SampleConfig`.
+        index_cache: use the frame index (``riskmm.data.index``: every frame YAML parsed once,
+            cached beside the data, reused by every later dataset, rank and setting); False
+            parses the YAMLs this dataset needs instead; None (default): on unless
+            ``$RISKMM_INDEX_CACHE`` is ``0`` / ``false`` / ``off`` / ``no``.
     """
 
     def __init__(
@@ -242,6 +257,8 @@ class V2XSampleDataset(Dataset):
         root: str | os.PathLike,
         split: str | Sequence[str] = "train",
         config: SampleConfig | None = None,
+        *,
+        index_cache: bool | None = None,
     ):
         self.cfg = config or SampleConfig()
         self.root = os.fspath(root)
@@ -254,16 +271,17 @@ class V2XSampleDataset(Dataset):
             bad.append(str(w.message))
         self.scenes: list[_Scene] = []
         self.index: list[tuple[int, int, int]] = []  # (scene, ego id, t)
-        from tqdm import tqdm
-
-        # Reading every frame YAML takes a while on the real dataset: a bar when there are many.
-        # Only the frames the index needs are parsed here (key frames, each sample's delayed
-        # frames and their history, the ego's nearest raw neighbour for its speed); any other raw
-        # 10 Hz frame is parsed when a sample first asks for it (see ``_AgentFrames``).
-        for sc in tqdm(scenarios, desc="reading frames", unit="scene", disable=len(scenarios) < 20):
+        # With the frame index (the default) no YAML is parsed here once its cache exists (the
+        # first time, every YAML of the split is parsed, in parallel). Without it only the frames
+        # the index needs are parsed here (key frames, each sample's delayed frames and their
+        # history, the ego's nearest raw neighbour for its speed); any other raw 10 Hz frame is
+        # parsed when a sample first asks for it (see ``_AgentFrames``).
+        parsed = index_scenarios(scenarios) if cache_enabled(index_cache) else None
+        for n_sc, sc in enumerate(scenarios):
             frames: dict[int, _AgentFrames] = {}
             for aid, agent in sc.agents.items():
-                af = _AgentFrames(agent.yaml_paths, cfg.skip_bad)
+                pa = None if parsed is None else parsed[n_sc][aid]
+                af = _AgentFrames(agent.yaml_paths, cfg.skip_bad, pa)
                 for ts in list(af):
                     if ts % KEY_FRAME_STEP == 0:
                         af.load(ts, bad)

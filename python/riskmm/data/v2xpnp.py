@@ -119,16 +119,20 @@ _YamlLoader.add_implicit_resolver(
 # other text (quotes, anchors, tags, comments, flow mappings, blank lines, tabs, non-ASCII, ...)
 # returns None and is left to PyYAML. It is ~15x faster than the C loader (whose resolver and
 # constructor run in Python), which is most of what indexing a data set costs.
-_FAST_OUTSIDE = re.compile(r"[^ -~\n]|[\"'#&*!|>%@`{}?\\]")
+# The characters of the subset (printable ASCII and newlines, no quoting, comment, anchor, tag,
+# flow-mapping or block-scalar indicators).
+_FAST_CHARS = bytes(sorted(set(range(32, 127)) - set(b"\"'#&*!|>%@`{}?\\") | {10}))
+_FLOAT = r"[-+]?(?:[0-9]+\.[0-9]*(?:[eE][-+]?[0-9]+)?|[0-9]+[eE][-+]?[0-9]+)"
 _FAST_SCALAR = re.compile(
-    r"(?P<int>[-+]?(?:0|[1-9][0-9]*))"
-    r"|(?P<float>[-+]?(?:[0-9]+\.[0-9]*(?:[eE][-+]?[0-9]+)?|[0-9]+[eE][-+]?[0-9]+))"
-    r"|(?P<word>[A-Za-z_][A-Za-z0-9_.\-]*)"
+    rf"(?P<int>[-+]?(?:0|[1-9][0-9]*))|(?P<float>{_FLOAT})|(?P<word>[A-Za-z_][A-Za-z0-9_.\-]*)"
 ).fullmatch
+_FAST_FLOATS = re.compile(rf"{_FLOAT}(?: *, *{_FLOAT})*").fullmatch  # "1.5, -2.0, 3e-05"
 # YAML 1.1 words PyYAML resolves to booleans or null (never strings).
 _YAML_WORDS = frozenset(
     "yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF null Null NULL".split()
 )
+_SCALARS: dict[str, object] = {}  # converted scalars (class names, ...): immutable values
+_KEYS: dict[str, object] = {}  # converted mapping keys (never floats)
 
 
 class _NotFast(Exception):
@@ -136,15 +140,24 @@ class _NotFast(Exception):
 
 
 def _fast_scalar(t: str):
+    v = _SCALARS.get(t)
+    if v is not None:
+        return v
     m = _FAST_SCALAR(t)
     kind = None if m is None else m.lastgroup
     if kind == "float":
-        return float(t)
-    if kind == "int":
-        return int(t)
-    if kind == "word" and t not in _YAML_WORDS:
-        return t
-    raise _NotFast
+        v = float(t)
+    elif kind == "int":
+        v = int(t)
+    elif kind == "word" and t not in _YAML_WORDS:
+        v = t
+    else:
+        raise _NotFast
+    if len(_SCALARS) > 4096:
+        _SCALARS.clear()
+        _KEYS.clear()
+    _SCALARS[t] = v
+    return v
 
 
 def _fast_flow(s: str, i: int) -> tuple[list, int]:
@@ -179,23 +192,36 @@ def _fast_flow(s: str, i: int) -> tuple[list, int]:
         i += 1
 
 
+def _fast_value(s: str):
+    """A value written on one line: a plain scalar or a flow sequence."""
+    if s[0] != "[":
+        return _fast_scalar(s)
+    if s[-1] == "]" and s.count("[") == 1 and s.count("]") == 1:  # flat
+        inner = s[1:-1]
+        if _FAST_FLOATS(inner) is not None:
+            return list(map(float, inner.split(",")))
+        if not inner.strip(" "):
+            return []
+        return [_fast_scalar(v.strip(" ")) for v in inner.split(",")]
+    value, end = _fast_flow(s, 0)
+    if end != len(s):
+        raise _NotFast
+    return value
+
+
 class _FastYaml:
     def __init__(self, text: str):
+        if " \n" in text or "\n\n" in text or text[:1] in ("", "\n") or text[-1] == " ":
+            raise _NotFast  # blank lines, trailing spaces
         lines = text.split("\n")
-        if lines and lines[-1] == "":
+        if lines[-1] == "":
             lines.pop()
-        self.ind: list[int] = []
-        self.con: list[str] = []
-        for ln in lines:
-            c = ln.lstrip(" ")
-            if not c or c[-1] == " ":
-                raise _NotFast
-            self.ind.append(len(ln) - len(c))
-            self.con.append(c)
-        if not self.con or self.ind[0] != 0 or self.con[0].startswith("- ") or self.con[0] == "-":
+        self.con = con = [ln.lstrip(" ") for ln in lines]
+        self.ind = ind = [len(a) - len(b) for a, b in zip(lines, con, strict=True)]
+        if not con or ind[0] != 0 or con[0].startswith("- ") or con[0] == "-":
             raise _NotFast  # the document must be a block mapping
         value, i = self.node(0, 0)
-        if i != len(self.con):
+        if i != len(con):
             raise _NotFast
         self.value = value
 
@@ -210,56 +236,65 @@ class _FastYaml:
             raise _NotFast
         return self.seq(i, n) if c.startswith("- ") else self.mapping(i, n)
 
-    def after(self, i: int, n: int) -> int:
-        """Line i + 1, which must not continue line i (deeper indentation)."""
-        i += 1
-        if i < len(self.con) and self.ind[i] > n:
-            raise _NotFast
-        return i
-
     def inline(self, s: str, i: int, n: int):
-        """The value written after ``key: `` / ``- `` on line i (of indentation n)."""
-        if s[0] != "[":
-            return _fast_scalar(s), self.after(i, n)
-        if s[-1] == "]" and s.count("[") == 1 and s.count("]") == 1:  # flat, on one line
-            inner = s[1:-1]
-            if not inner.strip(" "):
-                return [], self.after(i, n)
-            return [_fast_scalar(v.strip(" ")) for v in inner.split(",")], self.after(i, n)
-        while s.count("[") != s.count("]"):  # a flow sequence wrapped over more lines
-            i += 1
-            if i >= len(self.con) or self.ind[i] <= n:
-                raise _NotFast
-            s = s + " " + self.con[i]
-        value, end = _fast_flow(s, 0)
-        if end != len(s):
+        """The value written after ``key: `` / ``- `` on line i (of indentation n), and the next
+        line (which must not continue this one)."""
+        ind, con = self.ind, self.con
+        if s[0] == "[":
+            while s.count("[") != s.count("]"):  # a flow sequence wrapped over more lines
+                i += 1
+                if i >= len(con) or ind[i] <= n:
+                    raise _NotFast
+                s = s + " " + con[i]
+        value = _fast_value(s)
+        i += 1
+        if i < len(con) and ind[i] > n:
             raise _NotFast
-        return value, self.after(i, n)
+        return value, i
 
     def mapping(self, i: int, n: int) -> tuple[dict, int]:
         ind, con = self.ind, self.con
+        size = len(con)
         out: dict = {}
-        while i < len(con) and ind[i] == n:
-            k, sep, rest = con[i].partition(":")
-            if not sep or k.startswith("- ") or k == "-":
-                raise _NotFast
-            key = _fast_scalar(k)
-            if isinstance(key, float):
-                raise _NotFast
-            if not rest:
+        while i < size and ind[i] == n:
+            c = con[i]
+            k, sep, v = c.partition(": ")
+            if not sep:  # "key:" and the value on the next lines (or none)
+                if c[-1] != ":":
+                    raise _NotFast
+                k = c[:-1]
+            key = _KEYS.get(k)
+            if key is None:
+                key = _fast_scalar(k)
+                if isinstance(key, float):
+                    raise _NotFast
+                if len(_KEYS) > 4096:
+                    _KEYS.clear()
+                _KEYS[k] = key
+            if not sep:
                 i += 1
-                if i < len(con) and ind[i] > n:
-                    value, i = self.node(i, ind[i])
-                elif i < len(con) and ind[i] == n and con[i].startswith("- "):
-                    value, i = self.seq(i, n)  # a sequence may sit at the key's indentation
+                if i < size and ind[i] > n:
+                    out[key], i = self.node(i, ind[i])
+                elif i < size and ind[i] == n and con[i].startswith("- "):
+                    out[key], i = self.seq(i, n)  # a sequence may sit at the key's indentation
                 else:
-                    value = None
-            elif rest[0] == " " and len(rest) > 1 and rest[1] != " ":
-                value, i = self.inline(rest[1:], i, n)
-            else:
-                raise _NotFast
+                    out[key] = None
+                continue
+            # The usual lines first: a scalar, or a flow sequence of floats.
+            if v[0] != "[":
+                value = _SCALARS.get(v)
+                if value is None:
+                    value = _fast_scalar(v)
+            elif v[-1] == "]" and _FAST_FLOATS(v, 1, len(v) - 1) is not None:
+                value = list(map(float, v[1:-1].split(",")))
+            else:  # other, nested or wrapped flow sequences
+                out[key], i = self.inline(v, i, n)
+                continue
             out[key] = value
-        if i < len(con) and ind[i] > n:
+            i += 1
+            if i < size and ind[i] > n:
+                raise _NotFast
+        if i < size and ind[i] > n:
             raise _NotFast
         return out, i
 
@@ -283,7 +318,7 @@ class _FastYaml:
 
 def _fast_yaml(text: str):
     """``yaml.load(text, _YamlLoader)`` for a text in the fast path's subset, else None."""
-    if not text.isascii() or _FAST_OUTSIDE.search(text) is not None:
+    if not text.isascii() or text.encode("ascii").translate(None, _FAST_CHARS):
         return None
     try:
         return _FastYaml(text).value
@@ -294,9 +329,9 @@ def _fast_yaml(text: str):
 def _floats(value, n: int, path: str, what: str) -> list[float]:
     try:
         out = [float(v) for v in value]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise DataError(f"{path}: {what}: expected {n} numbers, got {value!r}") from None
-    if len(out) != n or not all(math.isfinite(v) for v in out):
+    if len(out) != n or not all(map(math.isfinite, out)):
         raise DataError(f"{path}: {what}: expected {n} finite numbers, got {value!r}")
     return out
 
@@ -359,6 +394,46 @@ def read_frame(yaml_path: str | os.PathLike) -> Frame:
             obj_type=obj_type,
         )
     return Frame(lidar_to_world=x_to_world(pose), objects=objects, lidar_pose=pose)
+
+
+def frame_table(text: str) -> tuple[np.ndarray, list[int], np.ndarray, list[str]] | None:
+    """What :func:`read_frame` makes of a frame YAML's text, as arrays, for a text in the fast
+    YAML subset whose content is valid: ``(lidar_pose [6], track ids [k], boxes [k, 7] (x, y, z,
+    length, width, height, yaw; bit for bit read_frame's), obj_types [k])``. None for anything
+    else (read_frame then gives the frame or the error). For indexing many files: no ``Object``
+    is made and the checks run on arrays."""
+    data = _fast_yaml(text)
+    if not isinstance(data, dict) or "lidar_pose" not in data:
+        return None
+    try:
+        pose = np.array(data["lidar_pose"], np.float64)
+        vehicles = data.get("vehicles") or {}
+        if pose.shape != (6,) or not np.isfinite(pose).all() or not isinstance(vehicles, dict):
+            return None
+        tids = list(vehicles)
+        objs = list(vehicles.values())
+        if not all(type(t) is int for t in tids) or not all(type(v) is dict for v in objs):
+            return None
+        k = len(objs)
+        if k == 0:
+            return pose, [], np.zeros((0, 7)), []
+        zero = (0.0, 0.0, 0.0)
+        loc = np.array([v["location"] for v in objs], np.float64)
+        ang = np.array([v["angle"] for v in objs], np.float64)
+        ext = np.array([v["extent"] for v in objs], np.float64)
+        ctr = np.array([v.get("center", zero) for v in objs], np.float64)
+        if any(a.shape != (k, 3) or not np.isfinite(a).all() for a in (loc, ang, ext, ctr)):
+            return None
+        if not (ext > 0).all():
+            return None
+        boxes = np.empty((k, 7))
+        boxes[:, :3] = loc + ctr
+        boxes[:, 3:6] = 2.0 * ext
+        boxes[:, 6] = [math.radians(a) for a in ang[:, 1].tolist()]
+        types = [str(v.get("obj_type", "Car")) for v in objs]
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return None
+    return pose, tids, boxes, types
 
 
 # ---------------------------------------------------------------------------------------------
@@ -590,6 +665,12 @@ def find_map(root: Path, scenario_dir: Path) -> Path | None:
     return None
 
 
+def _subdirs(path: Path) -> list[str]:
+    """The names of the folders in ``path`` (links to folders included), sorted."""
+    with os.scandir(path) as it:
+        return sorted(e.name for e in it if e.is_dir())
+
+
 def discover(
     root: str | os.PathLike,
     splits: Sequence[str] | str | None = None,
@@ -615,29 +696,40 @@ def discover(
             if explicit:
                 raise DataError(f"{sdir}: split folder not found")
             continue
-        for scen_dir in sorted(p for p in sdir.iterdir() if p.is_dir()):
+        # One os.scandir per folder (what Path.iterdir / glob / is_file did with a stat per file).
+        for scen_name in _subdirs(sdir):
+            scen_dir = sdir / scen_name
             agents: dict[int, Agent] = {}
-            for adir in sorted(p for p in scen_dir.iterdir() if p.is_dir()):
-                aid = _int_name(adir.name)
+            for agent_name in _subdirs(scen_dir):
+                aid = _int_name(agent_name)
                 if aid is None or aid == 0:
                     continue
+                adir = scen_dir / agent_name
                 agent = Agent(id=aid, path=adir)
-                for y in sorted(adir.glob("*.yaml")):
-                    ts = _int_name(y.stem)
+                with os.scandir(adir) as it:
+                    entries = {e.name: e for e in it}
+                for name in sorted(n for n in entries if n.endswith(".yaml")):
+                    stem = name[: -len(".yaml")]
+                    ts = _int_name(stem)
                     if ts is None:
                         continue
+                    y = adir / name
                     lidar = next(
-                        (y.with_suffix(s) for s in (".pcd", ".bin") if y.with_suffix(s).is_file()),
+                        (
+                            stem + s
+                            for s in (".pcd", ".bin")
+                            if stem + s in entries and entries[stem + s].is_file()
+                        ),
                         None,
                     )
                     if lidar is None:
-                        msg = f"{y}: no LiDAR file {y.with_suffix('.pcd').name} or .bin beside it"
+                        msg = f"{y}: no LiDAR file {stem}.pcd or .bin beside it"
                         if not skip_bad:
                             raise DataError(msg)
                         bad.append(msg)
                         continue
                     agent.yaml_paths[ts] = y
-                    agent.lidar_paths[ts] = lidar
+                    agent.lidar_paths[ts] = adir / lidar
                 if agent.yaml_paths:
                     agents[aid] = agent
             if agents:

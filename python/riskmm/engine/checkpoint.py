@@ -52,13 +52,17 @@ def rng_state() -> dict:
 
 
 def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
+    """Restores :func:`rng_state`'s states. A checkpoint written on a GPU machine also resumes on
+    a machine without CUDA (its ``cuda`` states are then skipped; on fewer GPUs the extra ones
+    are), and states that a ``map_location`` moved onto a GPU are taken back to the CPU."""
+    torch.set_rng_state(state["torch"].cpu())
     n = state["numpy"]
     np.random.set_state((n[0], np.array(n[1], dtype=np.uint32), n[2], n[3], n[4]))
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        for i, s in enumerate(state["cuda"][: torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(s.cpu(), i)
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
@@ -123,15 +127,42 @@ def model_from_checkpoint(
     ckpt = load_checkpoint(path, map_location=device)
     cfg = config_with_overrides(ckpt["config"], overrides)
     model = model_factory(cfg).to(device)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except (RuntimeError, KeyError) as e:
-        first = str(e).strip().splitlines()[0]
-        raise CheckpointError(
-            f"{os.fspath(path)}: weights do not fit the model of its config: {first[:160]}"
-        ) from None
+    load_weights(model, ckpt["model"], path, "the model of its config")
     model.eval()
     return model, cfg, ckpt
+
+
+def load_weights(
+    model: nn.Module, state: dict, path: str | os.PathLike, what: str = "the model"
+) -> None:
+    """Loads the state dict ``state`` (from the checkpoint ``path``) into ``model``, every
+    tensor: a missing, extra or differently shaped one is a :class:`CheckpointError` naming the
+    file and the first such tensors (``what`` names the model in the message)."""
+    name = os.fspath(path)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{name}: its 'model' entry is not a state dict")
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    extra = [k for k in state if k not in own]
+    shapes = [
+        f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}"
+        for k in own
+        if k in state and torch.is_tensor(state[k]) and state[k].shape != own[k].shape
+    ]
+    problems = []
+    if missing:
+        problems.append(f"missing {', '.join(missing[:3])}")
+    if extra:
+        problems.append(f"unexpected {', '.join(extra[:3])}")
+    if shapes:
+        problems.append(f"shape of {', '.join(shapes[:2])}")
+    if not problems:
+        try:
+            model.load_state_dict(state)
+        except (RuntimeError, KeyError, TypeError) as e:
+            problems = [str(e).strip().splitlines()[0][:160] if str(e).strip() else repr(e)]
+    if problems:
+        raise CheckpointError(f"{name}: weights do not fit {what}: {'; '.join(problems)}")
 
 
 def config_with_overrides(raw: dict, overrides: Sequence[str]) -> Config:
@@ -154,6 +185,7 @@ __all__ = [
     "build_model",
     "config_with_overrides",
     "load_checkpoint",
+    "load_weights",
     "model_from_checkpoint",
     "resume_config",
     "rng_state",

@@ -5,6 +5,17 @@ interface when every process is on this host), nccl on GPUs. Every process build
 from the same seed, parameters are broadcast from rank 0 (:func:`broadcast_parameters`), and after
 backward the gradients are averaged with one all-reduce of their concatenation
 (:func:`average_gradients`).
+
+Failures: an exception on one process must stop every process (not leave the others waiting in
+the next collective until its timeout). The loop meets at fixed points, each a collective every
+process reaches: after start-up, after each step's forward (:func:`agree_on_failure`, a 1-value
+all-reduce), in the gradient all-reduce (a failure flag rides on it, for an exception in
+backward) and after the last step. A process that fails anywhere between two such points takes
+its error to the next one; there every process learns that one failed, the failed ones share
+their first message (:func:`raise_agreed`) and every process raises: the failed process its own
+error, the others the first failed process's, as :class:`riskmm.errors.NonFiniteLoss` (a
+diverged model), ``ValueError`` (bad input, exit 2) or :class:`PeerFailure` (anything else).
+An error raised by a collective itself (a dead peer, a timeout) is not shared again.
 """
 
 from __future__ import annotations
@@ -15,6 +26,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+from riskmm.errors import NonFiniteLoss
 
 
 def exists(v) -> bool:
@@ -96,21 +109,31 @@ def all_reduce_sum(t: torch.Tensor, dist: Dist) -> torch.Tensor:
     return t
 
 
-def average_gradients(params: Sequence[nn.Parameter], dist: Dist) -> None:
+def average_gradients(params: Sequence[nn.Parameter], dist: Dist, failed: bool = False) -> bool:
     """Averages ``.grad`` over the processes with one all-reduce of their concatenation; a
-    parameter that has no gradient on any process keeps ``grad = None``."""
+    parameter that has no gradient on any process keeps ``grad = None``. ``failed``: this
+    process's backward raised (its gradients are then not used); returns whether any process's
+    did (the caller then calls :func:`raise_agreed` on every process)."""
     if not dist.active:
-        return
-    flat = [p.grad.reshape(-1) if exists(p.grad) else p.new_zeros(p.numel()) for p in params]
-    has = torch.tensor([exists(p.grad) for p in params], dtype=flat[0].dtype, device=flat[0].device)
+        return failed
+    dtype = params[0].dtype if params else torch.float32
+    flat = [
+        p.grad.reshape(-1) if exists(p.grad) and not failed else p.new_zeros(p.numel())
+        for p in params
+    ]
+    flags = [exists(p.grad) and not failed for p in params] + [failed]
+    has = torch.tensor(flags, dtype=dtype, device=dist.device)
     buf = all_reduce_sum(torch.cat([*flat, has]), dist)
-    seen = buf[-len(params) :]
+    if buf[-1] > 0:
+        return True
+    seen = buf[-1 - len(params) : -1]
     offset = 0
     for i, p in enumerate(params):
         n = p.numel()
         if seen[i] > 0:
             p.grad = (buf[offset : offset + n] / dist.world).view_as(p).clone()
         offset += n
+    return False
 
 
 def broadcast_parameters(model: nn.Module, dist: Dist) -> None:
@@ -121,13 +144,100 @@ def broadcast_parameters(model: nn.Module, dist: Dist) -> None:
             td.broadcast(t.data, 0)
 
 
+class PeerFailure(RuntimeError):
+    """Another process of the torchrun job failed (the message names it and its error)."""
+
+
+_AGREED = "_riskmm_agreed"
+
+
+def agreed(error: BaseException) -> bool:
+    """Whether every process raises ``error`` (or its counterpart) at this point."""
+    return bool(getattr(error, _AGREED, False))
+
+
+def mark_agreed(error: BaseException) -> BaseException:
+    """Marks ``error`` as raised on every process (a decision all processes took together)."""
+    setattr(error, _AGREED, True)
+    return error
+
+
+def is_collective_error(error: BaseException) -> bool:
+    """An error of torch.distributed itself (a dead peer, a timeout): not shareable."""
+    if not torch.distributed.is_available():
+        return False
+    return isinstance(error, getattr(torch.distributed, "DistError", ()))
+
+
+def agree_on_failure(dist: Dist, error: BaseException | None = None) -> None:
+    """A meeting point (module docstring): every process calls it at the same place, those that
+    failed with their ``error``. Returns when none failed; otherwise raises on every process
+    (:func:`raise_agreed`). Alone: raises ``error`` if given."""
+    if not dist.active:
+        if exists(error):
+            raise mark_agreed(error)
+        return
+    flag = torch.tensor([0.0 if error is None else 1.0], device=dist.device)
+    if all_reduce_sum(flag, dist).item() > 0:
+        raise_agreed(dist, error)
+
+
+def share_failure(error: BaseException, dist: Dist) -> None:
+    """Called where ``error`` escapes the loop on this process: unless every process raised it
+    already (:func:`agreed`) or a collective raised it, takes it to the next meeting point,
+    where every process raises (this one ``error`` itself)."""
+    if dist.active and not agreed(error) and not is_collective_error(error):
+        agree_on_failure(dist, error)
+
+
+def _error_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return (text.splitlines()[0] if text else type(error).__name__)[:300]
+
+
+def raise_agreed(dist: Dist, error: BaseException | None) -> None:
+    """Every process calls this once all know that some process failed: the failed processes'
+    first lines are gathered, and every process raises (module docstring)."""
+    if not dist.active:
+        raise mark_agreed(error)
+    import torch.distributed as td
+
+    mine = None
+    if exists(error):
+        kind = (
+            "nonfinite"
+            if isinstance(error, NonFiniteLoss)
+            else "input"
+            if isinstance(error, ValueError | OSError)
+            else "error"
+        )
+        mine = (type(error).__name__, kind, _error_line(error))
+    gathered: list = [None] * dist.world
+    td.all_gather_object(gathered, mine)
+    if exists(error):
+        raise mark_agreed(error)
+    rank, (name, kind, line) = next((r, g) for r, g in enumerate(gathered) if g is not None)
+    where = f"process {rank} of {dist.world} failed"
+    if kind == "nonfinite":
+        raise mark_agreed(NonFiniteLoss(f"{where}: {line}"))
+    if kind == "input":
+        raise mark_agreed(ValueError(f"{where}: {line}"))
+    raise mark_agreed(PeerFailure(f"{where}: {name}: {line}"))
+
+
 _all_reduce_sum = all_reduce_sum  # the name the loop used before the move
 
 __all__ = [
     "Dist",
+    "PeerFailure",
+    "agree_on_failure",
+    "agreed",
     "all_reduce_sum",
     "average_gradients",
     "broadcast_parameters",
+    "mark_agreed",
+    "raise_agreed",
     "setup_distributed",
+    "share_failure",
     "to_device",
 ]

@@ -55,6 +55,7 @@ from riskmm.engine.distributed import to_device
 from riskmm.engine.runlog import mpc_failure_count
 from riskmm.engine.source import SampleSource
 from riskmm.frames import KEY_DT, box7_to_5
+from riskmm.metrics.bootstrap import N_BOOT, bootstrap, ci95
 
 #: The metrics of DESIGN §7, in table order.
 METRICS = (
@@ -114,6 +115,20 @@ def _new_accumulator(cfg: Config):
     return MetricAccumulator(epa_score_threshold=cfg.model.score_threshold, dt=_DT)
 
 
+class _Tee:
+    """Feeds every ``add_*`` call to several accumulators (the split's and the scene's)."""
+
+    def __init__(self, *accs):
+        self.accs = accs
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            for a in self.accs:
+                getattr(a, name)(*args, **kwargs)
+
+        return call
+
+
 @torch.no_grad()
 def evaluate(
     model: nn.Module,
@@ -123,26 +138,87 @@ def evaluate(
     device: torch.device | str = "cpu",
     progress: bool = False,
     desc: str = "eval",
+    n_boot: int = N_BOOT,
+    boot_seed: int = 0,
+    risk_override: str | None = None,
+    perception: dict | None = None,
+    batch_size: int = 1,
 ) -> dict:
-    """Every metric (module docstring) of ``model`` on the samples of ``source``."""
-    from tqdm import tqdm
+    """Every metric (module docstring) of ``model`` on the samples of ``source``, with 95 %
+    bootstrap intervals over the test scenes (``n_boot`` resamples, seed ``boot_seed``; 0
+    disables them). ``risk_override="uniform"`` evaluates the model with its risk map replaced by
+    the uniform one (the ablation "does the plan depend on the map?").
+
+    ``perception``: a dict (filled on first use) from sample position in ``source`` to the
+    model's scenario-awareness outputs (``scene_feature`` + ``det`` + ``pred``), shared by models
+    with one frozen perception (planner variants warm-started from one ``stage1.pt``): each is
+    computed once, by the first model evaluated with the dict. ``latency_ms`` then times the
+    planning stage only, and ``meta["perception_cached"]`` says so.
+
+    ``batch_size``: samples per forward (> 1 is faster; ``latency_ms`` is then the batch's time
+    divided by its size; the metrics do not depend on it)."""
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size: must be an int >= 1, got {batch_size!r}")
 
     device = torch.device(device)
     model.eval()
-    acc = _new_accumulator(cfg)
-    cv = _new_accumulator(cfg)
+    risk_map = getattr(model, "risk_map", None)
+    if risk_override is not None and risk_map is None:
+        raise ValueError("risk_override: this model has no risk map")
+    old_override = getattr(risk_map, "override", None)
+    if risk_map is not None:
+        risk_map.override = risk_override
+    try:
+        return _evaluate(
+            model, source, cfg, device, progress, desc, n_boot, boot_seed, perception, batch_size
+        )
+    finally:
+        if risk_map is not None:
+            risk_map.override = old_override
+
+
+def _evaluate(
+    model, source, cfg, device, progress, desc, n_boot, boot_seed, perception, batch_size
+) -> dict:
+    from tqdm import tqdm
+
+    from riskmm.metrics import risk as risk_metrics
+
+    risk_map = getattr(model, "risk_map", None)
+    acc_all = _new_accumulator(cfg)
+    cv_all = _new_accumulator(cfg)
+    scenes: dict[str, tuple] = {}  # scenario -> (model's, constant velocity's) accumulators
     bits, latency = [], []
     mpc_failures = 0.0
-    for i in tqdm(range(len(source)), desc=desc, unit="scene", disable=not progress):
-        batch = to_device(source.batch([i]), device)
+    starts = range(0, len(source), batch_size)
+    for start in tqdm(starts, desc=desc, unit="batch", disable=not progress):
+        idx = list(range(start, min(start + batch_size, len(source))))
+        batch = to_device(source.batch(idx), device)
+        accs, cvs = [], []  # per sample: the split's accumulator and its scene's
+        for b in range(len(idx)):
+            scene = str(batch["scenario"][b])
+            if scene not in scenes:
+                scenes[scene] = (_new_accumulator(cfg), _new_accumulator(cfg))
+            accs.append(_Tee(acc_all, scenes[scene][0]))
+            cvs.append(_Tee(cv_all, scenes[scene][1]))
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
-        outputs = model(batch, stage=2)
+        key = tuple(idx)
+        if perception is None:
+            outputs = model(batch, stage=2)
+        else:
+            if key not in perception:
+                p = model.scene_feature(batch)
+                p["det"] = model.detection_head(p["features"])
+                p["pred"] = model.prediction_head(p["features"])
+                perception[key] = p
+                t0 = time.perf_counter()  # the perception is shared: time the planning stage
+            outputs = model(batch, stage=2, features=perception[key])
         dets = model.detect(outputs)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        latency.append(1000.0 * (time.perf_counter() - t0))
+        latency.append(1000.0 * (time.perf_counter() - t0) / len(idx))
         failures = mpc_failure_count(outputs)
         mpc_failures += failures or 0.0
 
@@ -150,9 +226,9 @@ def evaluate(
             m = _np(batch["gt_mask"][b]).astype(bool)
             gt = _np(batch["gt_boxes"][b])[m]
             pb, ps = _np(det["boxes"]).astype(np.float64), _np(det["scores"]).astype(np.float64)
-            acc.add_detection(box7_to_5(pb), ps, box7_to_5(gt).astype(np.float64))
+            accs[b].add_detection(box7_to_5(pb), ps, box7_to_5(gt).astype(np.float64))
             fut = _np(det["future"]).astype(np.float64).reshape(len(pb), cfg.data.future, 2)
-            acc.add_prediction(
+            accs[b].add_prediction(
                 pb[:, :2],
                 fut,
                 gt[:, :2],
@@ -160,10 +236,13 @@ def evaluate(
                 _np(batch["gt_future_valid"][b])[m].astype(bool),
                 pred_scores=ps,
             )
-        occ = torch.sigmoid(outputs["occupancy"].float())
-        acc.add_occupancy(np.round(_np(occ), 4), _np(batch["occupancy"]))
+        occ = np.round(_np(torch.sigmoid(outputs["occupancy"].float())), 4)
+        occ_gt = _np(batch["occupancy"])
+        for b in range(len(idx)):
+            accs[b].add_occupancy(occ[b : b + 1], occ_gt[b : b + 1])
 
         plan = _np(outputs["plan"]).astype(np.float64)
+        steps = cfg.data.future + 1
         for b, row in enumerate(ego_rows(batch)):
             ego_v = int(torch.nonzero(batch["veh_is_ego"][b]).flatten()[0])
             if not bool(batch["veh_future_valid"][b, ego_v].all()):
@@ -172,13 +251,21 @@ def evaluate(
             planned = np.concatenate([zero, plan[row][None]], 1)
             gt_plan = np.concatenate([zero, _np(batch["veh_future"][b, ego_v])[None]], 1)
             speed = float(batch["veh_speed"][b, ego_v])
-            const = np.zeros((1, 7, 3))
-            const[0, :, 0] = speed * _DT * np.arange(7)
+            const = np.zeros((1, steps, 3))
+            const[0, :, 0] = speed * _DT * np.arange(steps)
             size = _np(batch["veh_size"][b, ego_v])[None].astype(np.float64)
             agents, agent_size, valid = _gt_agents(batch, b)
             inputs = (size, agents[None], agent_size[None], valid[None])
-            acc.add_planning(planned, gt_plan, *inputs)
-            cv.add_planning(const, gt_plan, *inputs)
+            accs[b].add_planning(planned, gt_plan, *inputs)
+            cvs[b].add_planning(const, gt_plan, *inputs)
+
+        if outputs.get("risk_map") is not None and risk_map is not None:
+            rows = ego_rows(batch)
+            cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres)[rows]
+            w = outputs["risk_map"][rows]
+            lifts, ents = risk_metrics.lift(w, cells).cpu(), risk_metrics.entropy(w).cpu()
+            for b in range(len(idx)):
+                accs[b].add_risk(lifts[b : b + 1], ents[b : b + 1])
 
         if "bits" in outputs and cfg.model.fusion != "none":
             bt = _np(outputs["bits"]).astype(np.float64)
@@ -189,8 +276,8 @@ def evaluate(
         else:
             bits.extend([0.0] * len(dets))
 
-    m = acc.compute()
-    c = cv.compute()
+    m = acc_all.compute()
+    c = cv_all.compute()
     lat = latency[1:] if len(latency) > 1 else latency
     metrics = {
         "ap@0.3": m["ap@0.3"],
@@ -206,23 +293,63 @@ def evaluate(
         "bits_per_frame": float(np.mean(bits)) if bits else float("nan"),
         "latency_ms": float(np.mean(lat)) if lat else float("nan"),
     }
-    return {
+    if risk_map is not None and "risk_map" in outputs:
+        metrics["risk_lift"], metrics["risk_entropy"] = m["risk_lift"], m["risk_entropy"]
+    refs = {
+        "constant_velocity": {"ade": c["ade"], "cr": c["cr"], "box_collision_rate": c["box_cr"]},
+        "gt_trajectory": {"ade": 0.0, "cr": m["cr_gt"], "box_collision_rate": m["box_cr_gt"]},
+    }
+    out = {
         "metrics": metrics,
-        "references": {
-            "constant_velocity": {
-                "ade": c["ade"],
-                "cr": c["cr"],
-                "box_collision_rate": c["box_cr"],
-            },
-            "gt_trajectory": {"ade": 0.0, "cr": m["cr_gt"], "box_collision_rate": m["box_cr_gt"]},
-        },
+        "references": refs,
         "meta": {
             "frames": int(m["frames_detection"]),
             "planning_scenarios": int(m["scenarios_planning"]),
+            "scenes": len(scenes),
+            "perception_cached": perception is not None,
             "mpc_failures": mpc_failures,
             "device": str(device),
+            "bootstrap": {"resamples": n_boot, "seed": boot_seed, "unit": "test scene"},
         },
     }
+    if n_boot:
+        # Per-scene accumulators, resampled (DESIGN §4 Intervals). bits / latency are not
+        # resampled (a cost, not a result).
+        keys = _BOOT_KEYS + (("risk_lift", "risk_entropy") if "risk_lift" in metrics else ())
+        names = [k for k in scenes]
+        bm = bootstrap([scenes[k][0] for k in names], keys, n_boot, boot_seed)
+        bc = bootstrap([scenes[k][1] for k in names], ("ade", "cr", "box_cr"), n_boot, boot_seed)
+        boot = {_METRIC_NAME.get(k, k): v for k, v in bm.items() if k not in ("cr_gt", "box_cr_gt")}
+        boot_cv = {_METRIC_NAME.get(k, k): v for k, v in bc.items()}
+        boot_gt = {"cr": bm["cr_gt"], "box_collision_rate": bm["box_cr_gt"]}
+        out["ci95"] = {k: ci95(v) for k, v in boot.items()}
+        out["references_ci95"] = {
+            "constant_velocity": {k: ci95(v) for k, v in boot_cv.items()},
+            "gt_trajectory": {k: ci95(v) for k, v in boot_gt.items()},
+        }
+        out["bootstrap"] = {  # the resampled values, for paired comparisons (not JSON)
+            "metrics": boot,
+            "constant_velocity": boot_cv,
+            "gt_trajectory": {"ade": np.zeros(n_boot), **boot_gt},
+        }
+    return out
+
+
+# Accumulator keys resampled for the intervals, and their names in the result.
+_BOOT_KEYS = (
+    "ap@0.3",
+    "ap@0.5",
+    "ap@0.7",
+    "epa",
+    "occupancy_auc",
+    "soft_iou",
+    "ade",
+    "cr",
+    "box_cr",
+    "cr_gt",
+    "box_cr_gt",
+)
+_METRIC_NAME = {"box_cr": "box_collision_rate"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -237,27 +364,50 @@ def sweep(
     grid: dict[str, Sequence[float]] = SWEEP_GRID,
     device: torch.device | str = "cpu",
     progress: bool = False,
+    only: dict[str, Sequence[str]] | None = None,
+    clean: dict[str, dict] | None = None,
 ) -> dict:
     """Evaluates every model at the clean setting and at each grid point (one data key changed
-    at a time). ``make_source(data_cfg_config)`` builds the samples of a setting.
+    at a time). ``make_source(config)`` builds the samples of a setting.
 
-    Returns ``{"clean": {name: metrics}, "<key>": {"values": [...], name: [metrics, ...]}}``."""
-    clean_src = make_source(cfg)
-    out: dict = {
-        "clean": {
-            n: evaluate(m, clean_src, cfg, device=device)["metrics"] for n, m in models.items()
-        }
-    }
-    del clean_src
+    ``only``: model name -> the grid keys it is evaluated on; on the other keys its entries are
+    its clean metrics (for a model the perturbation cannot reach, e.g. ego-only under pose noise
+    on the other agents), and ``"copied": [name, ...]`` in the key's entry says so. ``clean``:
+    model name -> metrics already computed on the clean setting (skips that evaluation).
+
+    Returns ``{"clean": {name: metrics}, "<key>": {"values": [...], name: [metrics, ...],
+    "copied": [...]}}``."""
+    only = only or {}
+    clean = dict(clean or {})
+    missing = [n for n in models if n not in clean]
+    if missing:
+        clean_src = make_source(cfg)
+        for n in missing:
+            clean[n] = evaluate(models[n], clean_src, cfg, device=device, n_boot=0)["metrics"]
+        del clean_src
+    out: dict = {"clean": {n: clean[n] for n in models}}
     for key, values in grid.items():
-        entry: dict = {"values": [float(v) for v in values]}
+        entry: dict = {"values": [float(v) for v in values], "copied": []}
         for n in models:
             entry[n] = []
+        run = [n for n in models if key in only.get(n, grid)]
+        for n in models:
+            if n not in run:
+                entry[n] = [clean[n] for _ in values]
+                entry["copied"].append(n)
         for v in values:
             c = replace(cfg, data=replace(cfg.data, **{key: float(v)}))
             src = make_source(c)
-            for n, m in models.items():
-                r = evaluate(m, src, c, device=device, progress=progress, desc=f"{key}={v:g}")
+            for n in run:
+                r = evaluate(
+                    models[n],
+                    src,
+                    c,
+                    device=device,
+                    progress=progress,
+                    desc=f"{key}={v:g}",
+                    n_boot=0,
+                )
                 entry[n].append(r["metrics"])
         out[key] = entry
     return out

@@ -139,6 +139,24 @@ class TrainResult:
     run_dir: Path
 
 
+class FeatureCache:
+    """F_p of each training sample under a frozen perception, computed once (``train.
+    feature_cache``). Exact: frozen modules run in eval mode, so a sample's F_p never changes;
+    keyed by the sample's dataset ``index``."""
+
+    def __init__(self):
+        self.store: dict = {}
+
+    def features(self, model: nn.Module, batch: dict) -> torch.Tensor:
+        keys = list(batch["index"])
+        if any(k not in self.store for k in keys):
+            with torch.no_grad():
+                f = model.scene_feature(batch)["features"]
+            for k, row in zip(keys, f, strict=True):
+                self.store.setdefault(k, row.detach())
+        return torch.stack([self.store[k] for k in keys])
+
+
 @dataclass
 class TrainState:
     """Where a run stands between two optimiser steps (all of it goes into a checkpoint)."""
@@ -152,6 +170,8 @@ class TrainState:
     epoch: int = 0  # data order: epoch and batch cursor within it
     cursor: int = 0
     params: list[nn.Parameter] = field(default_factory=list)
+    frozen: bool = False  # perception frozen (stage 2 with train.freeze_perception)
+    cache: FeatureCache | None = None  # F_p per sample under the frozen perception
 
     @property
     def stage(self) -> int:
@@ -199,15 +219,18 @@ def train_step(
     that refused a non-finite value (:class:`riskmm.errors.NonFiniteError`)."""
     model, optimizer, params, tc = state.model, state.optimizer, state.params, cfg.train
     at = f"step {state.step + 1} (stage {stage})"
+    failure = None
     try:
-        outputs = model(batch, stage=stage)
+        if exists(state.cache) and stage == 2:
+            outputs = model(batch, stage=stage, features=state.cache.features(model, batch))
+        else:
+            outputs = model(batch, stage=stage)
         losses = model.loss(outputs, batch)
-    except NonFiniteError as e:
-        # A diverged network hands NaN / inf to an op that checks its inputs (the MPC refuses a
-        # non-finite Q): that is the same stop as a non-finite loss.
-        raise NonFiniteLoss(
-            f"non-finite values inside the model at {at}: {str(e).splitlines()[0][:120]}"
-        ) from None
+    except Exception as e:
+        failure = _stop_for(e, at)
+    # Meeting point: an exception on any process stops every process here (the others would
+    # otherwise wait in the loss all-reduce for ever); alone it is just raised.
+    agree_on_failure(dist, failure)
     names = ["total", *sorted(k for k in losses if k != "total")]
     mpc_failures = mpc_failure_count(outputs)
     report = torch.stack([losses[k].detach().float().reshape(()) for k in names])
@@ -218,11 +241,15 @@ def train_step(
         k: float(v) / dist.world for k, v in zip(names, report[: len(names)].tolist(), strict=True)
     }
     if not all(math.isfinite(v) for v in terms.values()):
-        raise NonFiniteLoss(f"non-finite loss at {at}: {_one_line(terms)}")
+        raise mark_agreed(NonFiniteLoss(f"non-finite loss at {at}: {_one_line(terms)}"))
 
     optimizer.zero_grad(set_to_none=True)
-    losses["total"].backward()
-    average_gradients(params, dist)
+    try:
+        losses["total"].backward()
+    except Exception as e:
+        failure = _stop_for(e, at)
+    if average_gradients(params, dist, failed=exists(failure)):  # a failure flag rides on it
+        raise_agreed(dist, failure)
     grads = [p.grad for p in params if exists(p.grad)]
     if exists(tc.grad_clip):
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
@@ -235,7 +262,9 @@ def train_step(
             else 0.0
         )
     if not math.isfinite(grad_norm):
-        raise NonFiniteLoss(f"non-finite gradient norm at {at}, loss {terms['total']:.4g}")
+        raise mark_agreed(
+            NonFiniteLoss(f"non-finite gradient norm at {at}, loss {terms['total']:.4g}")
+        )
     optimizer.step()
 
     record = {"stage": stage, "loss": terms["total"]}
@@ -247,11 +276,42 @@ def train_step(
     return record, report[-1].item() > 0
 
 
-def load_init_state(model: nn.Module, init_state: dict) -> None:
-    """Loads ``init_state`` (another run's model state) where names and shapes match."""
+def _stop_for(error: Exception, at: str) -> Exception:
+    """The exception a failed forward / backward stops with: a diverged network hands NaN / inf
+    to an op that checks its inputs (the MPC refuses a non-finite Q), the same stop as a
+    non-finite loss; any other error is itself."""
+    if isinstance(error, NonFiniteError):
+        return NonFiniteLoss(
+            f"non-finite values inside the model at {at}: {str(error).splitlines()[0][:120]}"
+        )
+    return error
+
+
+def load_init_state(model: nn.Module, init_state: dict) -> list[str]:
+    """Loads ``init_state`` (another run's model state, e.g. a ``stage1.pt``'s ``model``) into
+    ``model``: every perception tensor (:meth:`RiskMM.perception_modules`) must be there with its
+    shape, and is loaded; any other tensor is loaded where name and shape match and otherwise
+    keeps its initialisation (a variant with another planner or cost-map input starts its own
+    planning stage). Returns the loaded names.
+
+    Raises ValueError naming the tensor when a perception tensor is missing or has another shape:
+    a warm start that silently kept part of the perception random would not compare planners on
+    one perception."""
     own = model.state_dict()
+    prefixes = tuple(f"{n}." for n in getattr(model, "PERCEPTION", ()))
+    for k in own:
+        if not k.startswith(prefixes):
+            continue
+        if k not in init_state:
+            raise ValueError(f"init_state: lacks the perception tensor {k}")
+        if own[k].shape != init_state[k].shape:
+            raise ValueError(
+                f"init_state: {k} has shape {tuple(init_state[k].shape)}, the model's is "
+                f"{tuple(own[k].shape)}"
+            )
     fit = {k: v for k, v in init_state.items() if k in own and own[k].shape == v.shape}
     model.load_state_dict(fit, strict=False)
+    return sorted(fit)
 
 
 def train(
@@ -266,6 +326,7 @@ def train(
     dist: Dist | None = None,
     handle_signals: bool = True,
     init_state: dict | None = None,
+    feature_cache: FeatureCache | None = None,
 ) -> TrainResult:
     """Trains per the module docstring and returns the trained model.
 
@@ -279,7 +340,11 @@ def train(
         dist: the torchrun place of this process (``setup_distributed``; default: alone).
         init_state: a fresh run starts from these weights where names and shapes match the
             model (e.g. another variant's ``stage1.pt`` model state, to share its scenario
-            awareness); the others keep their initialisation.
+            awareness); the others keep their initialisation (:func:`load_init_state`).
+        feature_cache: with ``train.freeze_perception`` and ``train.feature_cache``, the F_p
+            cache to use in stage 2 (shared between runs that freeze the same perception on the
+            same samples, e.g. planner variants warm-started from one ``stage1.pt``); default a
+            new one.
 
     Raises:
         NonFiniteLoss, Interrupted: see the module docstring.
@@ -400,6 +465,17 @@ def train(
             batch = to_device(next(batch_iter), dist.device)
             state.cursor += 1
 
+            frozen = stage == 2 and tc.freeze_perception
+            if frozen != state.frozen:
+                if not hasattr(model, "freeze_perception"):
+                    raise ValueError(
+                        "train.freeze_perception: this model has no perception to freeze"
+                    )
+                model.freeze_perception(frozen)
+                state.frozen = frozen
+                state.cache = None
+                if frozen and tc.feature_cache:
+                    state.cache = feature_cache if exists(feature_cache) else FeatureCache()
             record, stopping = train_step(state, batch, stage, cfg, dist, stop["signal"] != 0)
             state.step += 1
             state.stage_step += 1
@@ -431,6 +507,8 @@ def train(
             f"{e}; {ckpt_dir / 'last.pt'} is the last good checkpoint (step {last_good})"
         ) from None
     finally:
+        if state.frozen:
+            model.freeze_perception(False)
         bar.close()
         log.close()
         torch.use_deterministic_algorithms(was_deterministic, warn_only=was_warn_only)
@@ -445,6 +523,7 @@ def train(
 
 
 __all__ = [
+    "FeatureCache",
     "TrainResult",
     "TrainState",
     "cosine_lr",

@@ -17,7 +17,13 @@ is exactly what the plain functions give on the concatenated split:
   only by the ties it creates;
 * planning: displacement sums, and the CR / box-collision flags of the planned *and* of the GT ego
   trajectory (the human reference), both through the same functions
-  (:mod:`riskmm.metrics.planning`).
+  (:mod:`riskmm.metrics.planning`);
+* risk map (:mod:`riskmm.metrics.risk`): sums of the per-sample lift (samples with conflict cells)
+  and entropy.
+
+Intervals (DESIGN §4): keep one accumulator per test scene; :meth:`MetricAccumulator.merged`
+combines scenes with multiplicities (a bootstrap resample of scenes), and
+:func:`riskmm.metrics.bootstrap.bootstrap` recomputes every metric on such resamples.
 """
 
 from __future__ import annotations
@@ -57,8 +63,9 @@ class MetricAccumulator:
 
     Keys of :meth:`compute`: ``ap@0.3``, ``ap@0.5``, ``ap@0.7``, ``epa``, ``occupancy_auc``,
     ``soft_iou``, ``ade``, ``cr``, ``box_cr``, ``cr_gt``, ``box_cr_gt`` (CR and box-collision rate
-    of the GT ego trajectory), and the counts ``frames_detection``, ``frames_prediction``,
-    ``frames_occupancy``, ``scenarios_planning``. A metric with no data is NaN.
+    of the GT ego trajectory), ``risk_lift``, ``risk_entropy``, and the counts
+    ``frames_detection``, ``frames_prediction``, ``frames_occupancy``, ``scenarios_planning``.
+    A metric with no data is NaN.
     """
 
     def __init__(
@@ -95,6 +102,70 @@ class MetricAccumulator:
         self._flags: dict[str, list[np.ndarray]] = {
             k: [] for k in ("cr", "box_cr", "cr_gt", "box_cr_gt")
         }
+        self._lift = [0.0, 0]  # sum of per-sample lifts, samples with conflict cells
+        self._entropy = [0.0, 0]
+
+    def add_risk(self, lift: object, entropy: object) -> None:
+        """Per-sample ``lift [n]`` (NaN where a sample has no conflict cell) and ``entropy [n]``
+        of the ego's risk map (:func:`riskmm.metrics.risk.lift` / ``entropy``)."""
+        lv = np.asarray(to_numpy(lift, "lift"), dtype=np.float64).ravel()
+        ev = np.asarray(to_numpy(entropy, "entropy"), dtype=np.float64).ravel()
+        ok = ~np.isnan(lv)
+        self._lift = [self._lift[0] + float(lv[ok].sum()), self._lift[1] + int(ok.sum())]
+        self._entropy = [self._entropy[0] + float(ev.sum()), self._entropy[1] + ev.size]
+
+    @classmethod
+    def merged(
+        cls, parts: Sequence[MetricAccumulator], counts: Sequence[int] | None = None
+    ) -> MetricAccumulator:
+        """One accumulator holding ``counts[i]`` copies of ``parts[i]`` (default one each): what
+        accumulating those splits one after the other would give. Parameters come from
+        ``parts[0]``."""
+        counts = [1] * len(parts) if counts is None else [int(c) for c in counts]
+        if len(counts) != len(parts) or any(c < 0 for c in counts):
+            raise ValueError("counts: expected one non-negative count per part")
+        if not parts:
+            raise ValueError("parts: expected at least one accumulator")
+        p0 = parts[0]
+        out = cls.__new__(cls)
+        out.__dict__.update(
+            iou_thresholds=p0.iou_thresholds,
+            epa_score_threshold=p0.epa_score_threshold,
+            gate=p0.gate,
+            fde_threshold=p0.fde_threshold,
+            alpha=p0.alpha,
+            dt=p0.dt,
+        )
+        sel = [(p, c) for p, c in zip(parts, counts, strict=True) if c > 0]
+        out._det_scores = [a for p, c in sel for _ in range(c) for a in p._det_scores]
+        out._det_tp = [a for p, c in sel for _ in range(c) for a in p._det_tp]
+        out._det_gt = sum(c * p._det_gt for p, c in sel)
+        out._det_frames = sum(c * p._det_frames for p, c in sel)
+        out._epa = [sum(c * p._epa[i] for p, c in sel) for i in range(3)]
+        out._pred_frames = sum(c * p._pred_frames for p, c in sel)
+        tables = []
+        for p, c in sel:
+            t = p._merge_occupancy()
+            if t is not None:
+                tables.append((t[0], t[1] * c, t[2] * c))
+        out._occ_counts = merge_counts(*tables) if tables else None
+        out._occ_buffer, out._occ_buffered = [], 0
+        inter = [c * p._occ_inter for p, c in sel if p._occ_inter is not None]
+        denom = [c * p._occ_denom for p, c in sel if p._occ_denom is not None]
+        out._occ_inter = sum(inter[1:], inter[0]) if inter else None
+        out._occ_denom = sum(denom[1:], denom[0]) if denom else None
+        out._occ_frames = sum(c * p._occ_frames for p, c in sel)
+        out._ade_sum = sum(c * p._ade_sum for p, c in sel)
+        out._ade_n = sum(c * p._ade_n for p, c in sel)
+        out._flags = {
+            k: [f for p, c in sel for _ in range(c) for f in p._flags[k]] for k in p0._flags
+        }
+        out._lift = [sum(c * p._lift[0] for p, c in sel), sum(c * p._lift[1] for p, c in sel)]
+        out._entropy = [
+            sum(c * p._entropy[0] for p, c in sel),
+            sum(c * p._entropy[1] for p, c in sel),
+        ]
+        return out
 
     def add_detection(self, pred_boxes: object, pred_scores: object, gt_boxes: object) -> None:
         """One frame: ``pred_boxes [P, 5]``, ``pred_scores [P]``, ``gt_boxes [G, 5]``."""
@@ -218,6 +289,10 @@ class MetricAccumulator:
         for k, parts in self._flags.items():
             flags = np.concatenate(parts) if parts else np.zeros(0, bool)
             out[k] = float(flags.mean()) if flags.size else float("nan")
+        out["risk_lift"] = self._lift[0] / self._lift[1] if self._lift[1] else float("nan")
+        out["risk_entropy"] = (
+            self._entropy[0] / self._entropy[1] if self._entropy[1] else float("nan")
+        )
         out["frames_detection"] = float(self._det_frames)
         out["frames_prediction"] = float(self._pred_frames)
         out["frames_occupancy"] = float(self._occ_frames)

@@ -2,9 +2,12 @@
 
 * :class:`CNNPlanner` (Table II, "without the risk map"): a small conv head on the feature map
   ``F_p`` cropped around each vehicle (rotated to its heading, more of the road ahead than behind)
-  regresses the 6 future poses directly; no risk map, no MPC. Given the vehicles' speeds it
-  regresses a correction to the constant-velocity rollout (the same prior as the untrained MPC
-  planner, so the comparison is about the risk map + MPC, not the starting point).
+  regresses the future poses; no risk map, no MPC. ``residual=False`` (``model.planner = cnn``,
+  the paper's row): direct regression of the poses from the crop and the speed.
+  ``residual=True`` (``model.planner = cnn_residual``, a stronger extra baseline): a correction
+  to the constant-velocity rollout (the prior of the untrained MPC planner, so the comparison is
+  about the risk map + MPC, not the starting point). With ``model.route_command`` both also read
+  the route command, as the MPC's cost map does.
 * :class:`ModularPlanner` (Table I row 0, CooperRisk-style): detections -> predicted futures ->
   a hand-crafted risk field (an isotropic Gaussian of width ``FIELD_SIGMA`` around every other
   agent's predicted position at each step) -> the cost of the same MPC: fixed speed tracking
@@ -51,15 +54,21 @@ class CNNPlanner(nn.Module):
     Args:
         cfg: a ``ModelConfig`` (``channels``, ``cost_hidden`` as the MLP width).
         grid: the feature's BEV grid.
+        steps: planned poses per vehicle (``data.future``).
+        residual: regress a correction to the constant-velocity rollout instead of the poses.
+        extra: width of an optional per-vehicle input (the route command).
 
-    ``forward(F_p [B, C, H, W], veh_pose [B, V, 3], veh_mask [B, V], speed [B, V] | None) ->
-    plan [ΣV, 6, 3]``.
+    ``forward(F_p [B, C, H, W], veh_pose [B, V, 3], veh_mask [B, V], speed [B, V] | None,
+    extra [ΣV, k] | None) -> plan [ΣV, F, 3]``.
     """
 
-    def __init__(self, cfg, grid: BevGrid, steps: int = 6):
+    def __init__(
+        self, cfg, grid: BevGrid, steps: int = 6, *, residual: bool = True, extra: int = 0
+    ):
         super().__init__()
         c, hidden = cfg.channels, cfg.cost_hidden
         self.grid, self.future = grid, int(steps)
+        self.residual, self.extra = bool(residual), int(extra)
         along = torch.arange(-CROP_BEHIND, CROP_AHEAD + 1, dtype=torch.float32)
         across = torch.arange(CROP_LATERAL, dtype=torch.float32) - (CROP_LATERAL - 1) / 2
         la, al = torch.meshgrid(across, along, indexing="ij")  # rows lateral, columns along
@@ -75,10 +84,13 @@ class CNNPlanner(nn.Module):
             nn.AdaptiveAvgPool2d((2, 2)),
         )
         self.head = nn.Sequential(
-            nn.Linear(4 * c + 1, hidden), nn.ReLU(), nn.Linear(hidden, self.future * 3)
+            nn.Linear(4 * c + 1 + self.extra, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, self.future * 3),
         )
         with torch.no_grad():
-            self.head[-1].weight.mul_(0.01)
+            # residual: starts exactly at constant velocity; direct: small random poses
+            self.head[-1].weight.mul_(0.0 if self.residual else 0.01)
             self.head[-1].bias.zero_()
 
     def crops(self, feature: torch.Tensor, veh_pose: torch.Tensor, veh_mask: torch.Tensor):
@@ -104,13 +116,18 @@ class CNNPlanner(nn.Module):
         veh_pose: torch.Tensor,
         veh_mask: torch.Tensor,
         speed: torch.Tensor | None = None,
+        extra: torch.Tensor | None = None,
     ) -> torch.Tensor:
         x = self.conv(self.crops(feature, veh_pose, veh_mask)).flatten(1)  # [ΣV, 4C]
         mask = veh_mask.bool()
         v0 = None if speed is None else speed[mask].to(x.dtype)
-        extra = x.new_zeros(x.shape[0], 1) if v0 is None else 0.1 * v0[:, None]
-        plan = self.head(torch.cat([x, extra], 1)).reshape(-1, self.future, 3)
-        if v0 is not None:
+        inputs = [x, x.new_zeros(x.shape[0], 1) if v0 is None else 0.1 * v0[:, None]]
+        if self.extra:
+            if extra is None or extra.shape[-1] != self.extra:
+                raise ValueError(f"extra: expected [ΣV, {self.extra}] per-vehicle inputs")
+            inputs.append(extra.to(x.dtype))
+        plan = self.head(torch.cat(inputs, 1)).reshape(-1, self.future, 3)
+        if self.residual and v0 is not None:
             plan = plan + constant_velocity_plan(v0, self.future)
         return plan
 

@@ -40,6 +40,9 @@ def _softplus_inv(y: float) -> float:
 # Initial bias of one step's 14 parameters (module docstring).
 _INIT_Q = (1e-4, 1e-3, 0.1, 0.1)  # s, v, l, φ
 _INIT_M = (1.0, 0.0, 0.0, 2.0)  # R = M Mᵀ ≈ diag(1, 4)
+# Residual parametrisation: the targets start at constant velocity, so the tracking weights can
+# start large enough that a learned offset moves the plan (with 1e-4 on s it would not).
+_INIT_Q_RESIDUAL = (0.1, 0.1, 0.1, 0.1)
 
 
 def q_from_params(z: torch.Tensor, q_floor: float = 0.0) -> torch.Tensor:
@@ -65,9 +68,17 @@ class CostMap(nn.Module):
         hidden: width of the two hidden layers.
         r_floor: smallest eigenvalue of every R_k (> 0).
         q_floor: added to Q's diagonal (≥ 0).
+        extra: width of an optional per-vehicle input concatenated to F_r (speed, route
+            command, where the risk map looks; 0: F_r alone, the paper).
+        param: ``"absolute"`` (g, h as decoded, the paper) or ``"residual"``: the g outputs are
+            offsets Δ from the constant-velocity state ``x_cv,k = [v0·k·dt, v0, 0, 0]`` and
+            ``g_k = −Q_k (x_cv,k + scale·Δ_k)``, i.e. the MPC tracks ``x_cv + scale·Δ`` with
+            weights Q (the untrained planner is exactly constant velocity).
+        scale: the offsets' unit (m, m/s, m, rad per unit of the MLP's output).
+        dt: the MPC step (s), for ``x_cv``.
 
-    ``forward(F_r [N, C]) -> dict(Q [N, T, 4, 4], R [N, T, 2, 2], g [N, T, 4], h [N, T, 2],
-    Z [N, T, 14])``.
+    ``forward(F_r [N, C], extra [N, k] | None, speed [N] | None (needed by "residual")) ->
+    dict(Q [N, T, 4, 4], R [N, T, 2, 2], g [N, T, 4], h [N, T, 2], Z [N, T, 14])``.
     """
 
     def __init__(
@@ -77,16 +88,24 @@ class CostMap(nn.Module):
         hidden: int = 64,
         r_floor: float = 1e-3,
         q_floor: float = 0.0,
+        *,
+        extra: int = 0,
+        param: str = "absolute",
+        scale: float = 1.0,
+        dt: float = 0.5,
     ):
         super().__init__()
+        if param not in ("absolute", "residual"):
+            raise ValueError(f"param: expected 'absolute' or 'residual', got {param!r}")
+        self.extra, self.param, self.scale, self.dt = int(extra), param, float(scale), float(dt)
         if not r_floor > 0:
             raise ValueError(f"r_floor: must be > 0, got {r_floor!r}")
         if not q_floor >= 0:
             raise ValueError(f"q_floor: must be >= 0, got {q_floor!r}")
         self.steps, self.r_floor, self.q_floor = steps, float(r_floor), float(q_floor)
         self.mlp = nn.Sequential(
-            nn.LayerNorm(channels),
-            nn.Linear(channels, hidden),
+            nn.LayerNorm(channels + self.extra),
+            nn.Linear(channels + self.extra, hidden),
             nn.ReLU(),
             nn.Linear(hidden, hidden),
             nn.ReLU(),
@@ -94,18 +113,39 @@ class CostMap(nn.Module):
         )
         last = self.mlp[-1]
         with torch.no_grad():
-            last.weight.mul_(INIT_GAIN)
+            # residual: zero, so the untrained planner is exactly constant velocity
+            last.weight.mul_(0.0 if param == "residual" else INIT_GAIN)
             bias = torch.zeros(N_PARAMS)
-            bias[0:4] = torch.tensor([_softplus_inv(q) for q in _INIT_Q])
+            init_q = _INIT_Q_RESIDUAL if param == "residual" else _INIT_Q
+            bias[0:4] = torch.tensor([_softplus_inv(q) for q in init_q])
             bias[4:8] = torch.tensor(_INIT_M).mul(1 / M_MAX).atanh().mul(M_MAX)
             last.bias.copy_(bias.repeat(steps))
 
-    def forward(self, f_r: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        f_r: torch.Tensor,
+        extra: torch.Tensor | None = None,
+        speed: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        if self.extra:
+            if extra is None or extra.shape[-1] != self.extra:
+                raise ValueError(f"extra: expected [N, {self.extra}] per-vehicle inputs")
+            f_r = torch.cat([f_r, extra.to(f_r.dtype)], -1)
         z = self.mlp(f_r).unflatten(-1, (self.steps, N_PARAMS))  # [N, T, 14]
+        q_diag = nn.functional.softplus(z[..., 0:4]) + self.q_floor
+        g = z[..., 8:12]
+        if self.param == "residual":
+            if speed is None:
+                raise ValueError("speed: the residual cost map needs each vehicle's speed")
+            v0 = speed.to(z.dtype)[:, None]
+            k = torch.arange(self.steps, dtype=z.dtype, device=z.device)[None]
+            zero = torch.zeros_like(k * v0)
+            x_cv = torch.stack([v0 * k * self.dt, v0.expand_as(zero), zero, zero], -1)
+            g = -q_diag * (x_cv + self.scale * g)
         return {
-            "Q": q_from_params(z[..., 0:4], self.q_floor),
+            "Q": torch.diag_embed(q_diag),
             "R": r_from_params(z[..., 4:8], self.r_floor),
-            "g": z[..., 8:12],
+            "g": g,
             "h": z[..., 12:14],
             "Z": z,
         }

@@ -86,6 +86,8 @@ class MPCPlanner(nn.Module):
         self.u_min = None if cfg.u_min is None else tuple(float(u) for u in cfg.u_min)
         self.u_max = None if cfg.u_max is None else tuple(float(u) for u in cfg.u_max)
         self.relinearize = bool(cfg.relinearize)
+        # ops.mpc_solve's backend (config ``mpc_backend``; older configs without it: "auto").
+        self.backend = str(getattr(cfg, "mpc_backend", "auto"))
 
     def _solve(self, x0, q, r, g, h, v_ref, wb):
         with warnings.catch_warnings():
@@ -103,6 +105,7 @@ class MPCPlanner(nn.Module):
                 v_max=self.v_max,
                 u_min=self.u_min,
                 u_max=self.u_max,
+                backend=self.backend,
                 return_status=True,
             )
 

@@ -81,6 +81,26 @@ def sample_cells(feature: torch.Tensor, xy: torch.Tensor, grid: BevGrid) -> torc
     return out[..., 0].transpose(1, 2)
 
 
+def vehicle_frame_offsets(centres: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """``[N, H·W, 2]`` each cell centre ``centres [H·W, 2]`` in the own frame of each vehicle at
+    ``pose [N, 3]`` (x forward along its heading, y left; m)."""
+    d = centres[None] - pose[:, None, :2]
+    c, s = pose[:, 2, None].cos(), pose[:, 2, None].sin()
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+GEOMETRY_SCALE = 20.0  # m
+GEOMETRY_DIM = 5
+
+
+def geometry_features(offsets: torch.Tensor) -> torch.Tensor:
+    """``[..., 2]`` own-frame offsets (m) -> ``[..., 5]``: ``x/s, y/s, (x/s)², (y/s)²,
+    exp(-|p|/s)`` with ``s = GEOMETRY_SCALE``: the W_r-weighted mean of these says where the
+    vehicle looks (ahead / behind, left / right), how spread out, and how close."""
+    p = offsets / GEOMETRY_SCALE
+    return torch.cat([p, p.square(), torch.exp(-p.norm(dim=-1, keepdim=True))], -1)
+
+
 class RiskMap(nn.Module):
     """Eq. 3 (module docstring).
 
@@ -88,25 +108,75 @@ class RiskMap(nn.Module):
         channels: C of the feature map.
         heads: attention heads (must divide C).
         grid: the feature's BEV grid (``cfg.data.bev_grid()``).
+        feature: ``"residual"`` (F_r = LayerNorm(F_v + attention), the paper) or ``"attention"``
+            (F_r = LayerNorm(attention): the scene reaches F_r through W_r alone).
+        context: width of an optional per-vehicle context vector (heading, speed, command)
+            added to each query through a linear map (0: none, the paper).
+        geometry: also return the W_r-weighted mean of :func:`geometry_features` of every cell
+            in the vehicle's own frame (``[ΣV, 5]``; where the vehicle looks).
 
-    ``forward(feature [B, C, H, W], veh_xy [B, V, 2] (ego frame, m), veh_mask [B, V] bool) ->
-    (F_r [ΣV, C], W_r [ΣV, H·W])``.
+    ``forward(feature [B, C, H, W], veh_xy [B, V, 2] (ego frame, m), veh_mask [B, V] bool,
+    veh_yaw [B, V] | None, context [B, V, k] | None) -> (F_r [ΣV, C], W_r [ΣV, H·W],
+    geometry [ΣV, 5] | None)``.
+
+    ``override = "uniform"`` (an attribute, for the ablation "does the plan depend on the map?")
+    replaces every head's weights by the uniform distribution over the cells, so F_r becomes what
+    the mean of the scene gives; None (default) is the learned map.
     """
 
-    def __init__(self, channels: int, heads: int, grid: BevGrid):
+    def __init__(
+        self,
+        channels: int,
+        heads: int,
+        grid: BevGrid,
+        *,
+        feature: str = "residual",
+        context: int = 0,
+        geometry: bool = False,
+    ):
         super().__init__()
         if channels % heads:
             raise ValueError(f"heads: must divide channels ({channels}), got {heads}")
+        if feature not in ("residual", "attention"):
+            raise ValueError(f"feature: expected 'residual' or 'attention', got {feature!r}")
         self.grid = grid
-        self.channels = channels
+        self.channels, self.heads = channels, heads
+        self.feature, self.geometry = feature, bool(geometry)
+        self.override: str | None = None
         self.pos = PositionEmbedding(channels, grid)
         self.attn = nn.MultiheadAttention(channels, heads, batch_first=True)
         self.norm = nn.LayerNorm(channels)
+        self.context = nn.Linear(context, channels) if context else None
         self.register_buffer("centres", cell_centres(grid), persistent=False)  # [H·W, 2]
 
+    def _attend(self, queries, keys, values):
+        """Multi-head attention with nn.MultiheadAttention's parameters, computed explicitly so
+        the weights can be overridden: ``[B, V, C], [B, N, C], [B, N, C] -> out [B, V, C],
+        weights [B, V, N]`` (mean over heads)."""
+        b, v, c = queries.shape
+        n, h = keys.shape[1], self.heads
+        wq, wk, wv = self.attn.in_proj_weight.chunk(3)
+        bq, bk, bv = self.attn.in_proj_bias.chunk(3)
+        q = nn.functional.linear(queries, wq, bq).view(b, v, h, c // h).transpose(1, 2)
+        k = nn.functional.linear(keys, wk, bk).view(b, n, h, c // h).transpose(1, 2)
+        val = nn.functional.linear(values, wv, bv).view(b, n, h, c // h).transpose(1, 2)
+        if self.override == "uniform":
+            w = q.new_full((b, h, v, n), 1.0 / n)
+        elif self.override is None:
+            w = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(c // h), -1)  # [B, h, V, N]
+        else:
+            raise ValueError(f"override: expected None or 'uniform', got {self.override!r}")
+        out = (w @ val).transpose(1, 2).reshape(b, v, c)
+        return self.attn.out_proj(out), w.mean(1)
+
     def forward(
-        self, feature: torch.Tensor, veh_xy: torch.Tensor, veh_mask: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self,
+        feature: torch.Tensor,
+        veh_xy: torch.Tensor,
+        veh_mask: torch.Tensor,
+        veh_yaw: torch.Tensor | None = None,
+        context: torch.Tensor | None = None,
+    ):
         b, c, h, w = feature.shape
         if (h, w) != self.grid.shape or c != self.channels:
             raise ValueError(
@@ -114,15 +184,34 @@ class RiskMap(nn.Module):
                 f"got {tuple(feature.shape)}"
             )
         cells = feature.flatten(2).transpose(1, 2)  # [B, H·W, C]
-        keys = cells + self.pos(self.centres.to(feature.dtype))[None]
+        centres = self.centres.to(feature.dtype)
+        keys = cells + self.pos(centres)[None]
         f_v = sample_cells(feature, veh_xy, self.grid)  # [B, V, C]
         queries = f_v + self.pos(veh_xy.to(feature.dtype))
-        out, weights = self.attn(
-            queries, keys, cells, need_weights=True, average_attn_weights=True
-        )  # [B, V, C], [B, V, H·W]
-        f_r = self.norm(f_v + out)
+        if self.context is not None:
+            if context is None:
+                raise ValueError("context: this risk map reads a per-vehicle context")
+            queries = queries + self.context(context.to(feature.dtype))
+        out, weights = self._attend(queries, keys, cells)  # [B, V, C], [B, V, H·W]
+        f_r = self.norm(f_v + out) if self.feature == "residual" else self.norm(out)
         mask = veh_mask.bool()
-        return f_r[mask], weights[mask]
+        w_r = weights[mask]
+        geom = None
+        if self.geometry:
+            if veh_yaw is None:
+                raise ValueError("veh_yaw: the risk map's geometry needs the vehicles' headings")
+            pose = torch.cat([veh_xy, veh_yaw[..., None]], -1)[mask].to(feature.dtype)
+            phi = geometry_features(vehicle_frame_offsets(centres, pose))  # [ΣV, H·W, 5]
+            geom = (w_r[:, None, :] @ phi)[:, 0]  # [ΣV, 5]
+        return f_r[mask], w_r, geom
 
 
-__all__ = ["PositionEmbedding", "RiskMap", "cell_centres", "sample_cells"]
+__all__ = [
+    "GEOMETRY_DIM",
+    "PositionEmbedding",
+    "RiskMap",
+    "cell_centres",
+    "geometry_features",
+    "sample_cells",
+    "vehicle_frame_offsets",
+]

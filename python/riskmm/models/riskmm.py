@@ -37,9 +37,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from riskmm.batch import check_batch_fits
+from riskmm.batch import check_batch_fits, route_command
 from riskmm.config import Config, ModelConfig, SampleConfig
+from riskmm.frames import KEY_DT
 from riskmm.grid import check_model_grids
+from riskmm.metrics.risk import batch_conflict_cells, supervision_loss
 from riskmm.models.backbone import BEVBackbone
 from riskmm.models.baselines import CNNPlanner, ModularPlanner
 from riskmm.models.compression import Compression
@@ -52,7 +54,7 @@ from riskmm.models.occupancy_head import FlowHead, OccupancyHead
 from riskmm.models.pillars import PillarVFE
 from riskmm.models.planner import MPCPlanner, planning_loss
 from riskmm.models.prediction_head import PredictionHead
-from riskmm.models.risk_map import RiskMap
+from riskmm.models.risk_map import GEOMETRY_DIM, RiskMap
 from riskmm.models.temporal_fusion import TemporalFusion
 from riskmm.models.warp import project_points_to_ego, warp_to_ego
 
@@ -135,20 +137,90 @@ class RiskMM(nn.Module):
         self.occupancy_head = OccupancyHead(cfg, self.grid, steps=data.future + 1)
         self.flow_head = FlowHead(cfg, self.grid, steps=data.future)
         self.risk_map = self.cost_map = None
+        ctx = self.context_width
         if cfg.planner == "mpc":
-            self.risk_map = RiskMap(c, cfg.risk_heads, self.grid)
+            self.risk_map = RiskMap(
+                c,
+                cfg.risk_heads,
+                self.grid,
+                feature=cfg.risk_feature,
+                context=2 + ctx if cfg.risk_geometry else 0,
+                geometry=cfg.risk_geometry,
+            )
+            extra = ctx + (GEOMETRY_DIM if cfg.risk_geometry else 0)
             self.cost_map = CostMap(
                 c,
                 steps=data.future + 1,
                 hidden=cfg.cost_hidden,
                 r_floor=cfg.r_floor,
                 q_floor=cfg.q_floor,
+                extra=extra,
+                param=cfg.cost_param,
+                scale=cfg.cost_scale,
+                dt=KEY_DT,
             )
             self.planner: nn.Module = MPCPlanner(cfg)
-        elif cfg.planner == "cnn":
-            self.planner = CNNPlanner(cfg, self.grid, steps=data.future)
+        elif cfg.planner in ("cnn", "cnn_residual"):
+            self.planner = CNNPlanner(
+                cfg,
+                self.grid,
+                steps=data.future,
+                residual=cfg.planner == "cnn_residual",
+                extra=3 if cfg.route_command else 0,
+            )
         else:
             self.planner = ModularPlanner(cfg, steps=data.future + 1)
+
+    @property
+    def context_width(self) -> int:
+        """Width of the per-vehicle context the planner reads besides F_r: the speed (/10 m/s)
+        and, with ``route_command``, the command (one-hot). 0 in the paper's configuration (no
+        lever on), where the cost map reads F_r alone."""
+        cfg = self.config
+        if not (cfg.route_command or cfg.risk_geometry or cfg.cost_param == "residual"):
+            return 0
+        return 1 + (3 if cfg.route_command else 0)
+
+    def vehicle_context(self, batch: dict) -> torch.Tensor | None:
+        """``[B, V, context_width]`` (see :attr:`context_width`), or None when it is 0."""
+        if not self.context_width:
+            return None
+        parts = [batch["veh_speed"][..., None] / 10.0]
+        if self.config.route_command:
+            parts.append(route_command(batch["veh_future"], batch["veh_future_valid"]))
+        return torch.cat([p.to(batch["veh_pose"].dtype) for p in parts], -1)
+
+    PERCEPTION = (
+        "pillars",
+        "backbone",
+        "temporal_fusion",
+        "compression",
+        "fusion",
+        "map_encoder",
+        "detection_head",
+        "prediction_head",
+    )
+
+    def perception_modules(self) -> list[nn.Module]:
+        """Scenario awareness and its auxiliary heads (what ``train.freeze_perception`` freezes
+        in stage 2)."""
+        return [m for name in self.PERCEPTION if (m := getattr(self, name)) is not None]
+
+    def freeze_perception(self, frozen: bool = True) -> None:
+        """Stops (or restarts) gradients into :meth:`perception_modules` and keeps them in eval
+        mode (batch norms use their running statistics) whatever ``train()`` says."""
+        self._perception_frozen = bool(frozen)
+        for m in self.perception_modules():
+            for p in m.parameters():
+                p.requires_grad_(not frozen)
+        self.train(self.training)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if getattr(self, "_perception_frozen", False):
+            for m in self.perception_modules():
+                m.eval()
+        return self
 
     # ------------------------------------------------------------------------------------------
     def scene_feature(self, batch: dict) -> dict[str, torch.Tensor]:
@@ -189,33 +261,59 @@ class RiskMM(nn.Module):
             )
         return {"features": f_p, "fused": f_s, "bits": bits}
 
-    def forward(self, batch: dict, stage: int = 2) -> dict:
+    def forward(
+        self, batch: dict, stage: int = 2, features: torch.Tensor | dict | None = None
+    ) -> dict:
         """Outputs (DESIGN §6): ``features`` F_p [B, C, H, W], ``fused`` F_s, ``bits [B, A]``,
         ``det`` (dict of ``cls [B, n_a, H, W]``, ``box [B, n_a·7, H, W]``, ``dir [B, n_a·2, H,
         W]``), ``pred`` (offsets ``[B, n_a·6·2, H, W]``); stage 2 adds ``occupancy [B, T, H, W]``
         (logits), ``flow [B, T−1, H, W, 2]``, ``plan [ΣV, 6, 3]`` and, with the MPC planner,
-        ``risk_map [ΣV, H·W]``, ``cost`` (Q, R, g, h, Z) and ``plan_status [ΣV]``."""
+        ``risk_map [ΣV, H·W]``, ``cost`` (Q, R, g, h, Z) and ``plan_status [ΣV]``.
+
+        ``features``: scenario awareness computed before (a frozen perception's cache, stage 2
+        only), either F_p alone (a tensor: the outputs then hold no ``det`` / ``pred`` and the
+        loss no detection / prediction terms, constants for a frozen perception) or a dict of
+        those outputs (``features`` and any of ``fused``, ``bits``, ``det``, ``pred``), which are
+        passed through."""
         if stage not in (1, 2):
             raise ValueError(f"stage: expected 1 or 2, got {stage!r}")
         map_shape = self.map_grid.shape if self.map_encoder is not None else None
         check_batch_fits(batch, self.grid.shape, map_shape, self.data_config.future)
-        out = self.scene_feature(batch)
+        if features is not None:
+            if stage != 2:
+                raise ValueError("features: precomputed F_p is for stage 2 only")
+            out = dict(features) if isinstance(features, dict) else {"features": features}
+        else:
+            out = self.scene_feature(batch)
+            out["det"] = self.detection_head(out["features"])
+            out["pred"] = self.prediction_head(out["features"])
         f_p = out["features"]
-        out["det"] = self.detection_head(f_p)
-        out["pred"] = self.prediction_head(f_p)
         if stage == 1:
             return out
         out["occupancy"], f_occ = self.occupancy_head(f_p)  # F_p': the risk map's feature
         out["flow"] = self.flow_head(f_occ)
         veh_mask = batch["veh_mask"].bool()
         speed, size = batch["veh_speed"], batch["veh_size"]
+        ctx = self.vehicle_context(batch)  # [B, V, k] or None
         if self.config.planner == "mpc":
-            f_r, w_r = self.risk_map(f_occ, self._risk_queries(out, batch), veh_mask)
-            cost = self.cost_map(f_r)
+            query_ctx = None
+            if self.risk_map.context is not None:
+                yaw = batch["veh_pose"][..., 2:3]
+                query_ctx = torch.cat([yaw.cos(), yaw.sin(), ctx], -1)
+            f_r, w_r, geom = self.risk_map(
+                f_occ,
+                self._risk_queries(out, batch),
+                veh_mask,
+                batch["veh_pose"][..., 2],
+                query_ctx,
+            )
+            extra = [t for t in (None if ctx is None else ctx[veh_mask], geom) if t is not None]
+            cost = self.cost_map(f_r, torch.cat(extra, -1) if extra else None, speed[veh_mask])
             planned = self.planner(cost, speed[veh_mask], size[veh_mask])
             out.update(risk_map=w_r, cost=cost, plan=planned["plan"], plan_status=planned["status"])
-        elif self.config.planner == "cnn":
-            out["plan"] = self.planner(f_p, batch["veh_pose"], veh_mask, speed)
+        elif self.config.planner in ("cnn", "cnn_residual"):
+            cmd = None if ctx is None else ctx[veh_mask][:, 1:]
+            out["plan"] = self.planner(f_p, batch["veh_pose"], veh_mask, speed, cmd)
         else:
             dets = self.detect(out)
             out["plan"] = self.planner(dets, batch["veh_pose"], size, speed, veh_mask)
@@ -246,11 +344,12 @@ class RiskMM(nn.Module):
             terms.update(values)
             weights.update({k: float(head_weights.get(k, 1.0)) for k in values})
 
-        targets = self.detection_head.targets(batch)  # shared by both auxiliary heads
-        det = self.detection_head.loss(outputs["det"], batch, targets)
-        add(det, self.detection_head.loss_weights)
-        pred = self.prediction_head.loss(outputs["pred"], outputs["det"], batch, targets)
-        add(pred, self.prediction_head.loss_weights)
+        if "det" in outputs:  # absent with precomputed (frozen) features
+            targets = self.detection_head.targets(batch)  # shared by both auxiliary heads
+            det = self.detection_head.loss(outputs["det"], batch, targets)
+            add(det, self.detection_head.loss_weights)
+            pred = self.prediction_head.loss(outputs["pred"], outputs["det"], batch, targets)
+            add(pred, self.prediction_head.loss_weights)
         if "occupancy" in outputs:
             occ = self.occupancy_head.loss(outputs["occupancy"], batch)
             add(occ, self.occupancy_head.loss_weights)
@@ -258,6 +357,10 @@ class RiskMM(nn.Module):
             add(self.flow_head.loss(outputs["flow"], batch), self.flow_head.loss_weights)
         if "plan" in outputs:
             add(planning_loss(outputs["plan"], batch, self.config), {})  # already weighted
+        if self.config.risk_supervision > 0 and outputs.get("risk_map") is not None:
+            cells = batch_conflict_cells(batch, self.risk_map.centres)
+            risk = supervision_loss(outputs["risk_map"], cells)
+            add({"risk": self.config.risk_supervision * risk}, {})  # weighted here
         total = outputs["features"].new_zeros(())
         for k, v in terms.items():
             total = total + weights[k] * v

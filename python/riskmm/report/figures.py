@@ -91,9 +91,18 @@ def _ego_paths(batch: dict, b: int, interp: dict):
 
 
 def scene_figure(
-    batch: dict, b: int, det: dict, interp: dict, cfg: Config, path: str | os.PathLike
+    batch: dict,
+    b: int,
+    det: dict,
+    interp: dict,
+    cfg: Config,
+    path: str | os.PathLike,
+    conflict: np.ndarray | None = None,
+    lift: float | None = None,
 ) -> None:
-    """Fig. 3-style panels for sample ``b`` (module docstring), written to ``path``."""
+    """Fig. 3-style panels for sample ``b`` (module docstring), written to ``path``.
+    ``conflict [H, W]`` bool: the ego's conflict cells (``riskmm.metrics.risk``), outlined on the
+    risk map; ``lift``: the map's risk_lift on them, in the title."""
     plt = _plt()
     x0, y0, x1, y1 = cfg.data.eval_range
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.9))
@@ -146,6 +155,14 @@ def scene_figure(
         aspect="equal",
     )
     fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="attention weight")
+    if conflict is not None and conflict.any():
+        xs = np.linspace(x0, x1, conflict.shape[1] + 1)
+        ys = np.linspace(y0, y1, conflict.shape[0] + 1)
+        xc, yc = 0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1])
+        ax.contour(
+            xc, yc, conflict.astype(float), levels=[0.5], colors="deepskyblue", linewidths=0.8
+        )
+        ax.plot([], [], color="deepskyblue", lw=0.8, label="conflict cells")
     for box in gt_boxes:
         c = _box_corners(box)
         ax.plot(c[:, 0], c[:, 1], color="cyan", lw=0.5, alpha=0.7)
@@ -164,7 +181,10 @@ def scene_figure(
         if hasattr(handle, "set_sizes"):
             handle.set_sizes([12])
     axes[1].legend(fontsize=6, loc="upper left")
-    fig.suptitle(f"{batch['scenario'][b]} t={batch['timestamp'][b]}", fontsize=9)
+    title = f"{batch['scenario'][b]} t={batch['timestamp'][b]}"
+    if lift is not None and math.isfinite(lift):
+        title += f"   risk_lift = {lift:.2f} (uniform map = 1)"
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -212,15 +232,37 @@ def render(
     model.eval()
     paths = []
     device = next(model.parameters()).device
+    risk_map = getattr(model, "risk_map", None)
     for batch in batches:
         on_device = to_device(batch, device)
         dets = model.detect(model(on_device, stage=2))
         interps = model.interpret(on_device)
+        cells = lifts = None
+        if risk_map is not None:
+            from riskmm.batch import ego_rows
+            from riskmm.metrics import risk as risk_metrics
+
+            rows = ego_rows(on_device)
+            cells = risk_metrics.batch_conflict_cells(on_device, risk_map.centres)[rows]
+            ego_maps = torch.stack(
+                [torch.as_tensor(it["risk_map"][0]).reshape(-1) for it in interps]
+            ).to(cells.device)
+            lifts = risk_metrics.lift(ego_maps, cells).tolist()
+            cells = cells.reshape(-1, *risk_map.grid.shape).cpu().numpy()
         for b, (det, it) in enumerate(zip(dets, interps, strict=True)):
             tag = f"{prefix}{batch['scenario'][b]}_{batch['timestamp'][b]}"
             p3 = os.path.join(out_dir, f"fig3_{tag}.png")
             p4 = os.path.join(out_dir, f"fig4_{tag}.png")
-            scene_figure(batch, b, det, it, cfg, p3)
+            scene_figure(
+                batch,
+                b,
+                det,
+                it,
+                cfg,
+                p3,
+                conflict=None if cells is None else cells[b],
+                lift=None if lifts is None else lifts[b],
+            )
             cost_figure(it, p4, title=f"learned MPC weights of the ego, {tag}")
             paths += [p3, p4]
     return paths
@@ -248,7 +290,16 @@ def plot_sweep(
             for n in names:
                 ys = [result["clean"][n].get(metric), *(r.get(metric) for r in result[key][n])]
                 ys = [np.nan if y is None else y for y in ys]
-                ax.plot(xs, ys, marker="o", ms=3, label=n)
+                copied = n in result[key].get("copied", ())
+                label = f"{n} (unaffected: clean)" if copied else n
+                ax.plot(
+                    xs,
+                    ys,
+                    marker="" if copied else "o",
+                    ms=3,
+                    ls="--" if copied else "-",
+                    label=label,
+                )
             for n, vals in (references or {}).items():
                 y = vals.get(metric)
                 if y is not None and math.isfinite(y):
@@ -273,17 +324,20 @@ def plot_sweep(
 
 
 def loss_figure(runs: dict[str, Path], path: Path) -> None:
+    """Total training loss per optimiser step of each run, stage 1 and stage 2 side by side; the
+    x axis counts the steps within each stage (a run that starts at stage 2 lines up with one
+    that trained stage 1 first)."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3))
     for name, run in runs.items():
         recs = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines() if ln]
         for ax, stage in zip(axes, (1, 2), strict=True):
-            r = [x for x in recs if x["stage"] == stage]
+            r = [x for x in recs if x.get("stage") == stage and "loss" in x]
             if r:
-                ax.plot([x["step"] for x in r], [x["loss"] for x in r], label=name, lw=1)
+                ax.plot(range(1, len(r) + 1), [x["loss"] for x in r], label=name, lw=1)
     for ax, stage in zip(axes, (1, 2), strict=True):
         ax.set_title(f"stage {stage}: total training loss", fontsize=9)
-        ax.set_xlabel("optimiser step", fontsize=8)
+        ax.set_xlabel(f"optimiser step within stage {stage}", fontsize=8)
         ax.set_yscale("log")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -171,7 +172,11 @@ def generate_dataset(
     plan = scene_plan(num_scenes, seed, cfg)
     root = Path(os.fspath(out_dir))
     _prepare_root(root, overwrite)
-    jobs = [(os.fspath(root), split, name, kind, seed, i, cfg) for i, split, name, kind in plan]
+    raw = replace(cfg, raw_frames=True)
+    jobs = [
+        (os.fspath(root), split, name, kind, seed, i, raw if split in cfg.raw_splits else cfg)
+        for i, split, name, kind in plan
+    ]
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs), desc="synth scenes", unit="scene", disable=not progress)

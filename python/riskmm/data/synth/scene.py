@@ -74,6 +74,8 @@ class SynthConfig:
         traffic: traffic density and composition.
         raw_frames: also write the raw 10 Hz frames between key frames (timestamps stepping by
             1, as the real data), e.g. for the delay sweep (0 - 500 ms in 100 ms steps).
+        raw_splits: the splits whose scenes get their raw frames too (as ``raw_frames``), e.g.
+            ``("test",)``: a real delay axis for evaluation without the cost for training.
     """
 
     duration_s: float = 15.0
@@ -88,6 +90,12 @@ class SynthConfig:
     label_range: float = 100.0
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     raw_frames: bool = False
+    raw_splits: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        bad = [s for s in self.raw_splits if s not in ("train", "validate", "test")]
+        if bad:
+            raise ValueError(f"raw_splits: unknown split {bad[0]!r} (train, validate, test)")
 
 
 @dataclass

@@ -47,14 +47,20 @@ Decisions this package documents (DESIGN leaves them open):
 * NaN / inf in the incoming gradients propagate to the gradients of their problem (as in any torch
   op), on both backends; they are not an error. (An unsolved problem's gradient is zero even
   then.)
-* Backends: CPU tensors run in Rust (Riccati recursion + analytic adjoint, GIL released, rayon);
-  the forward's factorisation stays in Rust, inside the opaque ``_core.MpcFactorization`` that the
-  autograd context holds until the backward. Other devices, or ``backend="torch"``, run
-  :func:`mpc_solve_torch`, the pure-torch twin (batched Riccati over T differentiated by autograd;
-  the bounded problems by the same dual active set, vectorised over the batch on the condensed QP,
-  then one differentiable KKT solve at the active set, so its gradient is the same implicit one).
-  Double backward through the Rust path raises a RuntimeError (use ``backend="torch"`` for
-  higher-order gradients).
+* Backends (``backend=``, the config's ``model.mpc_backend``): ``"rust"`` runs the Rust core
+  (Riccati recursion + analytic adjoint, GIL released, rayon); the forward's factorisation stays in
+  Rust, inside the opaque ``_core.MpcFactorization`` that the autograd context holds until the
+  backward. For tensors on another device (CUDA) it is a round trip: the seven problem tensors go
+  to the host in one packed copy, X and U come back in one, and the backward pass copies the same
+  way (autograd's own copy nodes). ``"torch"`` runs :func:`mpc_solve_torch`, the pure-torch twin,
+  on the inputs' device (batched Riccati over T differentiated by autograd; the bounded problems by
+  the same dual active set, vectorised over the batch on the condensed QP, then one
+  differentiable KKT solve at the active set, so its gradient is the same implicit one; every
+  factorisation is a non-raising ``_ex`` call whose failure is ``STATUS_NOT_PD``). ``"auto"``
+  (default) is Rust for CPU tensors and :data:`AUTO_DEVICE_BACKEND` (``"rust"``, the round trip)
+  for the others: at the planner's size (B ~ 100, T = 7) the twin is launch-bound, and
+  ``benches/gpu.py`` measures both to confirm the choice. Double backward through the Rust path
+  raises a RuntimeError (use ``backend="torch"`` for higher-order gradients).
 * Validation: shapes, dtypes (float32 / float64, all the same) and devices are checked in
   Python; the finiteness of every input, ``wheelbase > 0`` and the bound ranges are checked in one
   pass by the Rust core on the Rust path (in Python on the torch path), always as a ValueError that
@@ -69,7 +75,13 @@ Function over ``riskmm._core``), :mod:`~riskmm.ops.mpc.twin` (the pure-torch twi
 :mod:`~riskmm.ops.mpc.status` (status codes, the process-wide counters of ``mpc_failures``).
 """
 
-from riskmm.ops.mpc.solve import DEFAULT_MAX_ITER, mpc_solve, mpc_solve_torch
+from riskmm.ops.mpc.solve import (
+    AUTO_DEVICE_BACKEND,
+    BACKENDS,
+    DEFAULT_MAX_ITER,
+    mpc_solve,
+    mpc_solve_torch,
+)
 from riskmm.ops.mpc.status import (
     STATUS_INFEASIBLE,
     STATUS_MAX_ITER,
@@ -81,6 +93,8 @@ from riskmm.ops.mpc.twin import RIDGE
 from riskmm.ops.mpc.validate import MAX_DT, MAX_MAX_ITER
 
 __all__ = [
+    "AUTO_DEVICE_BACKEND",
+    "BACKENDS",
     "DEFAULT_MAX_ITER",
     "MAX_DT",
     "MAX_MAX_ITER",

@@ -72,3 +72,19 @@ def solve_rust(ts: dict[str, torch.Tensor], dt: float, bounds, max_iter: int):
     differentiable through :class:`MpcRust`."""
     args = [ts[k] for k in SHAPES]
     return MpcRust.apply(*args, float(dt), *bounds, int(max_iter))
+
+
+def pack_to(tensors, device: torch.device) -> list[torch.Tensor]:
+    """``tensors`` (one dtype, one device) on ``device`` through ONE copy: flattened and
+    concatenated, copied, split and reshaped back (views of one contiguous buffer). Differentiable:
+    the backward pass is one copy back the same way. Seven small host <-> device copies cost seven
+    latencies (and, device -> host, seven synchronisations); one costs one."""
+    flat = torch.cat([t.reshape(-1) for t in tensors]).to(device)
+    parts = flat.split([t.numel() for t in tensors])
+    return [p.view(t.shape) for p, t in zip(parts, tensors, strict=True)]
+
+
+def to_host(ts: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The problem tensors ``ts`` (any device) on the CPU, by :func:`pack_to` (the round trip of
+    ``mpc_solve``'s Rust path for device tensors; package docstring, "Backends")."""
+    return dict(zip(ts, pack_to(list(ts.values()), torch.device("cpu")), strict=True))

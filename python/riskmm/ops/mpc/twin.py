@@ -4,7 +4,14 @@ against): the same problem, the same float64 arithmetic, the same bounds rule an
 Batched Riccati over T differentiated by autograd; the bounded problems by the same dual active set
 (Goldfarb-Idnani), vectorised over the batch on the QP condensed onto U, then one differentiable
 KKT solve at the active set, so its gradient is the same implicit one. Unsolved problems get an
-exactly zero gradient through :class:`_ZeroRows` (package docstring, "Training safety")."""
+exactly zero gradient through :class:`_ZeroRows` (package docstring, "Training safety").
+
+Never raises on a singular or indefinite system (it runs mid-training on the GPU): every dense
+factorisation is an ``_ex`` call (``cholesky_ex`` of the condensed Hessian, ``solve_ex`` of the
+working-set KKT systems) whose per-problem ``info`` (or a non-finite solution) maps to
+``STATUS_NOT_PD``, as the Rust core's failed condensed / working-set factorisations do; such a
+problem keeps its last finite iterate. The ``_ex`` calls also skip the host synchronisation that
+the raising calls make to check ``info`` on CUDA."""
 
 from __future__ import annotations
 
@@ -77,6 +84,7 @@ def _solve_torch_f64(ts, dt, bounds, max_iter, out_tol):
     a, bm = _dynamics(ts["v_ref"], ts["wheelbase"], dt)
     x, u, pd = _riccati(x0, qs, rr, g, h, a, bm)
     status = torch.where(pd, STATUS_OK, STATUS_NOT_PD).to(torch.uint8)
+    unsolved = False  # whether some problem may not be STATUS_OK (then the final guard runs)
     if any(v is not None for v in bounds):
         normals, rhs, en = _constraints(b, t, dt, x0.detach(), bounds)
         tol = _FEAS_TOL[x0.dtype]
@@ -87,8 +95,15 @@ def _solve_torch_f64(ts, dt, bounds, max_iter, out_tol):
             sub = lambda v: v[idx]  # noqa: E731
             gmat, qc = _condense(sub(x0), sub(qs), sub(rr), sub(g), sub(h), sub(a), sub(bm))
             with torch.no_grad():
-                act, st = _active_set(
-                    gmat.detach(), qc.detach(), normals, rhs[idx], en, max_iter, tol
+                act, st, u_it = _active_set(
+                    gmat.detach(),
+                    qc.detach(),
+                    normals,
+                    rhs[idx],
+                    en,
+                    max_iter,
+                    tol,
+                    u.detach()[idx].reshape(-1, 2 * t),
                 )
             # Differentiable KKT solve at the active set: G U + q = N_A w, N_Aᵀ U = b_A.
             n = 2 * t
@@ -103,8 +118,12 @@ def _solve_torch_f64(ts, dt, bounds, max_iter, out_tol):
             # b_A depends on x0 (speed bounds) differentiably.
             sub_bounds = [None if v is None else v[idx] for v in bounds]
             _, rhs_d, _ = _constraints(len(idx), t, dt, sub(x0), sub_bounds)
-            sol = torch.linalg.solve(kkt, torch.cat([-qc, rhs_d * act.to(x0.dtype)], 1))
-            u_flat = sol[:, :n]
+            sol, info = torch.linalg.solve_ex(kkt, torch.cat([-qc, rhs_d * act.to(x0.dtype)], 1))
+            # A singular final KKT system (or a problem the active set already gave up on as
+            # not PD): its last finite active-set iterate, STATUS_NOT_PD, zero gradient.
+            failed = (info != 0) | ~torch.isfinite(sol).all(1) | (st == STATUS_NOT_PD)
+            st = torch.where(failed, STATUS_NOT_PD, st).to(torch.uint8)
+            u_flat = torch.where(failed[:, None], u_it, sol[:, :n])
             # Active box bounds hold exactly (their implicit gradient is 0 there anyway).
             vm, lo, hi = sub_bounds
             if lo is not None:
@@ -114,18 +133,31 @@ def _solve_torch_f64(ts, dt, bounds, max_iter, out_tol):
             # Re-check every bound at the output dtype's tolerance: never a violated "OK".
             with torch.no_grad():
                 slack_c = u_flat.detach() @ normals - rhs_d.detach()
-                bad = (en & (slack_c < -out_tol * (1 + rhs_d.detach().abs()))).any(1)
+                bad = (en & (slack_c < -out_tol * (1 + rhs_d.detach().abs()))).any(1) & ~failed
                 st = torch.where(bad & (st == STATUS_OK), STATUS_MAX_ITER, st).to(torch.uint8)
             u_c = u_flat.reshape(-1, t, 2)
             u = u.index_put((idx,), u_c)
             x = x.index_put((idx,), _rollout(sub(x0), u_c, sub(a), sub(bm)))
             status = status.index_put((idx,), st)
+            unsolved = True
     if not bool(pd.all()):
         # No optimum: U = 0 and its rollout (as the Rust core), finite, marked STATUS_NOT_PD.
         coast = torch.zeros_like(u)
         keep = pd[:, None, None]
         x = torch.where(keep, x, _rollout(x0, coast, a, bm))
         u = torch.where(keep, u, coast)
+        unsolved = True
+    if unsolved:
+        # As the Rust core's `not_pd`: an unsolved problem whose iterate or rollout is not finite
+        # (overflow) coasts instead. Only checked when some problem may be unsolved (a sync).
+        with torch.no_grad():
+            finite = torch.isfinite(x).flatten(1).all(1) & torch.isfinite(u).flatten(1).all(1)
+            stray = (status != STATUS_OK) & ~finite
+        if bool(stray.any()):
+            coast = torch.zeros_like(u)
+            keep = ~stray[:, None, None]
+            x = torch.where(keep, x, _rollout(x0, coast, a, bm))
+            u = torch.where(keep, u, coast)
     return x, u, status
 
 
@@ -243,21 +275,28 @@ def _constraints(b, t, dt, x0, bounds):
     return normals, rhs, en
 
 
-def _active_set(gmat, qc, normals, rhs, en, max_iter, tol):
+def _active_set(gmat, qc, normals, rhs, en, max_iter, tol, u_start):
     """Goldfarb-Idnani dual active set, vectorised over the batch (no grad). Every step of every
     problem re-solves the KKT system of its working set (inactive rows pinned by identity rows).
-    Returns the active mask [B, m] and status [B]."""
+    ``u_start [B, n]`` is the unconstrained (Riccati) solution, the iterate a problem keeps when
+    its condensed Hessian ``gmat`` turns out not positive definite. A failed factorisation (a
+    singular working-set KKT system) ends that problem as ``STATUS_NOT_PD`` at its last finite
+    iterate, never an exception. Returns the active mask [B, m], status [B] and the last iterate
+    U [B, n]."""
     bsz, n = qc.shape
     m = normals.shape[1]
     dev, dt_ = qc.device, qc.dtype
     eps = torch.finfo(dt_).eps
-    u = torch.linalg.solve(gmat, -qc)
+    chol, info = torch.linalg.cholesky_ex(gmat)
+    u = torch.cholesky_solve(-qc.unsqueeze(-1), chol).squeeze(-1)
+    not_pd = (info != 0) | ~torch.isfinite(u).all(1)
+    u = torch.where(not_pd[:, None], u_start, u)
     act = torch.zeros(bsz, m, dtype=torch.bool, device=dev)
     mult = torch.zeros(bsz, m, dtype=dt_, device=dev)
     p = torch.full((bsz,), -1, dtype=torch.long, device=dev)
     up = torch.zeros(bsz, dtype=dt_, device=dev)
-    done = torch.zeros(bsz, dtype=torch.bool, device=dev)
-    status = torch.zeros(bsz, dtype=torch.uint8, device=dev)
+    done = not_pd.clone()
+    status = torch.where(not_pd, STATUS_NOT_PD, 0).to(torch.uint8)
     nnorm = normals.norm(dim=0)
     rows = torch.arange(bsz, device=dev)
     steps = torch.zeros(bsz, dtype=torch.long, device=dev)
@@ -292,7 +331,12 @@ def _active_set(gmat, qc, normals, rhs, en, max_iter, tol):
             ],
             1,
         )
-        sol = torch.linalg.solve(kkt, torch.cat([n_p, u.new_zeros(bsz, m)], 1))
+        sol, info = torch.linalg.solve_ex(kkt, torch.cat([n_p, u.new_zeros(bsz, m)], 1))
+        failed = run & ((info != 0) | ~torch.isfinite(sol).all(1))
+        status = torch.where(failed, torch.full_like(status, STATUS_NOT_PD), status)
+        done = done | failed
+        run = run & ~failed
+        sol = torch.where(run[:, None], sol, torch.zeros_like(sol))  # no NaN into idle rows
         z, r = sol[:, :n], sol[:, n:]  # G z + N_A r = n_p, N_Aᵀ z = 0
         ztn = (z * n_p).sum(1)
         sp = slack[rows, pc]
@@ -317,4 +361,4 @@ def _active_set(gmat, qc, normals, rhs, en, max_iter, tol):
         act[rows[rem], drop[rem]] = False
         mult[rows[rem], drop[rem]] = 0
         p = torch.where(add, torch.full_like(p, -1), p)
-    return act, status
+    return act, status, u

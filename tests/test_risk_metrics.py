@@ -1,0 +1,187 @@
+"""risk_lift / risk_entropy against a brute-force loop, the bootstrap intervals against a direct
+recomputation, and the paired ordering rule (issue 15)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from riskmm.metrics import MetricAccumulator
+from riskmm.metrics import risk as R
+from riskmm.metrics.bootstrap import bootstrap, ci95, paired, resample_counts
+
+# ---------------------------------------------------------------------------------------------
+# conflict cells, lift, entropy
+
+
+def _brute_conflict(path, pv, agents, av, centres):
+    """DESIGN §4 word for word, one vehicle, plain Python loops."""
+    n_a, k = agents.shape[:2]
+    out = np.zeros(len(centres), bool)
+    for a in range(n_a):
+        if not av[a, 0]:
+            continue
+        if math.dist(agents[a, 0], path[0]) < R.SELF_RADIUS:
+            continue
+        near = False
+        for i in range(k):
+            for j in range(path.shape[0]):
+                if av[a, i] and pv[j] and math.dist(agents[a, i], path[j]) <= R.CONFLICT_RANGE:
+                    near = True
+        if not near:
+            continue
+        for c, cen in enumerate(centres):
+            for i in range(k):
+                if av[a, i] and math.dist(cen, agents[a, i]) <= R.CELL_RADIUS:
+                    out[c] = True
+    return out
+
+
+@given(st.integers(0, 10_000))
+def test_conflict_cells_equal_a_brute_force_loop(seed):
+    rng = np.random.default_rng(seed)
+    n, n_a, k = 2, 4, 4
+    path = np.cumsum(rng.normal(0, 3, (n, k, 2)), 1)
+    pv = rng.random((n, k)) < 0.8
+    pv[:, 0] = True
+    agents = rng.normal(0, 12, (n, n_a, 1, 2)) + np.cumsum(rng.normal(0, 2, (n, n_a, k, 2)), 2)
+    agents[0, 0, 0] = path[0, 0] + 0.3  # vehicle 0 itself is among the agents
+    av = rng.random((n, n_a, k)) < 0.8
+    xs, ys = np.meshgrid(np.arange(-20, 20, 1.6) + 0.8, np.arange(-12, 12, 1.6) + 0.8)
+    centres = np.stack([xs.ravel(), ys.ravel()], -1)
+    got = R.conflict_cells(
+        torch.tensor(path),
+        torch.tensor(pv),
+        torch.tensor(agents),
+        torch.tensor(av),
+        torch.tensor(centres),
+    ).numpy()
+    for v in range(n):
+        want = _brute_conflict(path[v], pv[v], agents[v], av[v], centres)
+        np.testing.assert_array_equal(got[v], want)
+
+
+def test_lift_and_entropy_by_hand():
+    hw = 10
+    uniform = torch.full((1, hw), 1 / hw)
+    cells = torch.zeros(1, hw, dtype=torch.bool)
+    cells[0, :2] = True
+    assert R.lift(uniform, cells).item() == pytest.approx(1.0)
+    assert R.entropy(uniform).item() == pytest.approx(1.0)
+    focused = torch.zeros(1, hw)
+    focused[0, 0] = 1.0
+    assert R.lift(focused, cells).item() == pytest.approx(hw / 2)  # all mass on C: H·W / |C|
+    assert R.entropy(focused).item() == pytest.approx(0.0, abs=1e-12)
+    half = torch.tensor([[0.5, 0.0, 0.5] + [0.0] * 7])
+    assert R.lift(half, cells).item() == pytest.approx(0.5 * hw / 2)
+    assert R.entropy(half).item() == pytest.approx(math.log(2) / math.log(hw))
+    assert math.isnan(R.lift(uniform, torch.zeros(1, hw, dtype=torch.bool)).item())
+
+
+def test_supervision_loss_is_least_on_the_target():
+    cells = torch.zeros(2, 6, dtype=torch.bool)
+    cells[0, [1, 2]] = True  # vehicle 1 has none: left out
+    target = torch.tensor([[0, 0.5, 0.5, 0, 0, 0], [1 / 6] * 6])
+    other = torch.tensor([[0.1, 0.4, 0.4, 0.1, 0, 0], [1 / 6] * 6])
+    assert R.supervision_loss(target, cells) < R.supervision_loss(other, cells)
+    assert R.supervision_loss(target, cells).item() == pytest.approx(math.log(2))
+
+
+def test_the_accumulator_reports_the_mean_lift_over_samples_with_conflict_cells():
+    acc = MetricAccumulator()
+    acc.add_risk(torch.tensor([2.0, float("nan")]), torch.tensor([0.5, 0.7]))
+    acc.add_risk(torch.tensor([4.0]), torch.tensor([0.9]))
+    m = acc.compute()
+    assert m["risk_lift"] == pytest.approx(3.0) and m["risk_entropy"] == pytest.approx(0.7)
+
+
+# ---------------------------------------------------------------------------------------------
+# bootstrap over scenes
+
+
+def _scene_acc(rng, n_samples):
+    acc = MetricAccumulator()
+    for _ in range(n_samples):
+        gt = np.array([[rng.uniform(-5, 5), rng.uniform(-5, 5), 4.0, 2.0, 0.0]])
+        pred = gt + np.array([[rng.normal(0, 0.8), rng.normal(0, 0.8), 0, 0, 0]])
+        acc.add_detection(pred, np.array([rng.random()]), gt)
+        plan = np.zeros((1, 7, 3))
+        plan[0, :, 0] = np.arange(7) * rng.uniform(1, 3)
+        gt_plan = np.zeros((1, 7, 3))
+        gt_plan[0, :, 0] = np.arange(7) * 2.0
+        acc.add_planning(
+            plan,
+            gt_plan,
+            np.array([[4.5, 2.0]]),
+            np.zeros((1, 0, 7, 3)),
+            np.zeros((1, 0, 2)),
+            np.zeros((1, 0, 7), bool),
+        )
+        acc.add_risk(np.array([rng.uniform(0.5, 5)]), np.array([rng.uniform(0.8, 1)]))
+    return acc
+
+
+def test_merged_equals_accumulating_the_same_frames_again():
+    rng = np.random.default_rng(0)
+    scenes = [_scene_acc(rng, 3) for _ in range(4)]
+    counts = [2, 0, 1, 3]
+    merged = MetricAccumulator.merged(scenes, counts).compute()
+    # the same frames fed again, scene by scene, as often as counted
+    rng = np.random.default_rng(0)
+    again = MetricAccumulator()
+    for c, _ in zip(counts, range(4), strict=True):
+        state = rng.bit_generator.state
+        for _ in range(c):
+            rng.bit_generator.state = state
+            one = _scene_acc(rng, 3)
+            again = MetricAccumulator.merged([again, one])
+        if c == 0:
+            _scene_acc(rng, 3)
+    want = again.compute()
+    for k in ("ap@0.5", "ade", "cr", "risk_lift", "risk_entropy"):
+        assert merged[k] == pytest.approx(want[k], nan_ok=True), k
+
+
+def test_bootstrap_resamples_whole_scenes_and_its_interval_holds_the_estimate():
+    rng = np.random.default_rng(1)
+    scenes = [_scene_acc(rng, 4) for _ in range(6)]
+    boot = bootstrap(scenes, ["ade", "ap@0.5", "risk_lift"], n=200, seed=3)
+    counts = resample_counts(6, 200, 3)
+    assert counts.shape == (200, 6) and (counts.sum(1) == 6).all()
+    i = 17  # one resample recomputed directly
+    direct = MetricAccumulator.merged(scenes, counts[i]).compute()
+    assert boot["ade"][i] == pytest.approx(direct["ade"])
+    full = MetricAccumulator.merged(scenes).compute()
+    lo, hi = ci95(boot["ade"])
+    assert lo <= full["ade"] <= hi and lo < hi
+    # same seed, same resamples
+    again = bootstrap(scenes, ["ade"], n=200, seed=3)
+    np.testing.assert_array_equal(again["ade"], boot["ade"])
+
+
+# ---------------------------------------------------------------------------------------------
+# the ordering rule
+
+
+def test_paired_holds_only_when_the_interval_of_the_difference_excludes_zero():
+    base = np.linspace(1.0, 2.0, 100)
+    better = base - 0.5  # a is lower by 0.5 in every resample
+    p = paired(1.0, 1.5, better, base, lower=True)
+    assert p["held"] and p["diff"] == pytest.approx(-0.5) and p["ci95"][1] < 0
+    # noisy difference that straddles 0: not shown
+    noisy = base + np.where(np.arange(100) % 2 == 0, -0.3, 0.3)
+    assert not paired(1.0, 1.0, noisy, base, lower=True)["held"]
+    # the claim on the wrong side
+    assert not paired(2.0, 1.5, base + 0.5, base, lower=True)["held"]
+    # higher is better
+    assert paired(0.3, 0.2, base + 0.1, base, lower=False)["held"]
+    # NaN: not shown
+    p = paired(float("nan"), 1.0, base, base, lower=True)
+    assert not p["held"]
+    p = paired(1.0, 2.0, np.full(100, np.nan), base, lower=True)
+    assert not p["held"] and all(math.isnan(v) for v in p["ci95"])
