@@ -8,6 +8,10 @@ Writes the "mpc" section of benches/RESULTS.md. Every method solves the same unc
 problem and is checked against riskmm before it is timed; the loss is a fixed random linear
 function of (X, U) and the backward pass produces gradients for x0, Q, R, g, h, v_ref, wheelbase.
 The bounded riskmm row uses bounds that bind on every problem (no dense comparator handles them).
+
+It also writes the "mpc_backends" section: at the planner's size (B = 100, T = 7) the Rust path
+(``backend="rust"``) against the torch twin (``backend="torch"``) on the CPU, forward + backward,
+side by side (``--backends`` runs that section alone; benches/gpu.py has the same pair on a GPU).
 """
 
 from __future__ import annotations
@@ -198,11 +202,75 @@ def timed(fn, budget_s: float):
     return out, statistics.median(walls), statistics.median(cpus)
 
 
+def backends_section(repeat: int = 15) -> None:
+    """The "mpc_backends" section: Rust vs the twin at B = 100, T = 7 on the CPU (float32 as the
+    model), unconstrained and with bounds that bind on every problem; median of ``repeat`` calls
+    after one warm-up, each one forward + backward of the same fixed linear loss."""
+    b = 100
+    raw, w = problems(b, seed=100)
+    prob = leaves(raw)
+    cases = {"unconstrained": {}, "bounded (binding)": bounds(raw)}
+    rows = []
+    for case, kw in cases.items():
+        res = {}
+        for backend in ("rust", "torch"):
+            fn = lambda kw=kw, be=backend: run_riskmm(prob, w, backend=be, **kw)  # noqa: E731
+            x, u = fn()
+            walls, cpus = [], []
+            for _ in range(repeat):
+                c0, w0 = time.process_time(), time.perf_counter()
+                fn()
+                walls.append(time.perf_counter() - w0)
+                cpus.append(time.process_time() - c0)
+            grads = [a.grad.clone() for a in prob]
+            res[backend] = (statistics.median(walls), statistics.median(cpus), x, u, grads)
+        ref, twin = res["rust"], res["torch"]
+        diff = max(
+            float((a - c).abs().max() / c.abs().max().clamp(min=1e-30))
+            for a, c in zip([twin[2], twin[3], *twin[4]], [ref[2], ref[3], *ref[4]], strict=True)
+        )
+        rows.append((case, ref[0], ref[1], twin[0], twin[1], diff))
+        print(
+            f"B={b} {case:18s} rust {ref[0] * 1e3:8.3f} ms, torch twin {twin[0] * 1e3:8.3f} ms "
+            f"({twin[0] / ref[0]:.0f}x), max rel diff {diff:.1e}",
+            file=sys.stderr,
+        )
+    lines = [
+        "## mpc_backends: Rust vs the torch twin at the planner's size (CPU)",
+        "",
+        "Command: `PYTHONPATH=python python benches/mpc.py --backends` (also part of the full run)",
+        "",
+        f"Machine: {machine()}.",
+        "",
+        f"B = {b} problems, T = {T}, float32, one call = forward + backward of a fixed linear loss "
+        f"(gradients for all seven inputs); median of {repeat} calls after one warm-up, ms per "
+        "call, wall (process CPU time). The bounds are those of the mpc section (they bind on "
+        "every problem). `rel diff` = max relative difference of X, U and every gradient, twin "
+        "against Rust. On a GPU the same pair is in the gpu section (benches/gpu.py), which "
+        "decides `ops.mpc.AUTO_DEVICE_BACKEND`.",
+        "",
+        "| problems | rust ms | torch twin ms | twin / rust | rel diff |",
+        "|---|---|---|---|---|",
+    ]
+    for case, rw, rc, tw, tc, diff in rows:
+        lines.append(
+            f"| {case} | {rw * 1e3:.3f} ({rc * 1e3:.3f}) | {tw * 1e3:.2f} ({tc * 1e3:.2f}) | "
+            f"{tw / rw:.0f}× | {diff:.0e} |"
+        )
+    write_section("mpc_backends", "\n".join(lines))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="B = 256 and 1024 only, short budgets")
+    ap.add_argument(
+        "--backends", action="store_true", help="only the mpc_backends section (B = 100)"
+    )
     args = ap.parse_args()
     torch.set_num_threads(THREADS)
+    if args.backends:
+        backends_section()
+        return
     sizes = [256, 1024] if args.quick else [256, 1024, 4096]
     budget = 0.5 if args.quick else 2.0
     mpct = mpc_pytorch_runner()
@@ -275,6 +343,7 @@ def main() -> None:
     if mpct is None:
         lines.append("mpc.pytorch was not importable with this torch; its row is missing.")
     write_section("mpc", "\n".join(lines))
+    backends_section()
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ problem's own optimality / feasibility properties."""
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import numpy as np
@@ -794,3 +795,165 @@ def test_validation_quirks():
             ValueError, match=r"dt: must be a finite number in \(0, 10000\] seconds"
         ):
             mpc_solve(*prob, dt=1e200, backend=backend)
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 16: the twin never raises on a singular system; backends and the config field
+# ------------------------------------------------------------------------------------------------
+
+
+def _planner_like(b, t, seed, dtype=torch.float64):
+    """Shaped like the model's problems: x0 = [0, v0, 0, 0], diagonal Q ⪰ 0 and R ≻ 0, v_ref = v0,
+    a cost that pulls the speed up (so |v| ≤ v_max and the control bounds bind)."""
+    gen = torch.Generator().manual_seed(seed)
+    rnd = lambda *s: torch.rand(*s, generator=gen, dtype=torch.float64)  # noqa: E731
+    v0 = 2 + 10 * rnd(b)
+    z = torch.zeros(b, dtype=torch.float64)
+    x0 = torch.stack([z, v0, z, z], 1)
+    q = torch.diag_embed(0.01 + rnd(b, t, 4))
+    r = torch.diag_embed(0.1 + rnd(b, t, 2))
+    g, h = 4 * rnd(b, t, 4) - 2, 4 * rnd(b, t, 2) - 2
+    g[..., 1] -= 3.0
+    v = v0[:, None].expand(b, t).contiguous()
+    wb = 2.5 + rnd(b)
+    kw = dict(v_max=v0 + 0.5, u_min=[-1.0, -0.3], u_max=[0.6, 0.3])
+    return tuple(a.to(dtype) for a in (x0, q, r, g, h, v, wb)), kw
+
+
+@pytest.mark.parametrize("where", ["hessian", "condensed", "kkt"])
+def test_twin_never_raises_on_a_singular_system(monkeypatch, where):
+    """The twin (the path of CUDA tensors) meets an exactly singular system in one problem of a
+    batch, mid-training: no exception; that problem is STATUS_NOT_PD with finite outputs and
+    exactly zero gradients; every other problem is what it is alone.
+
+    * hessian: Q = 0 and R = -RIDGE·I make the control Hessian exactly zero (the Riccati sees it);
+    * condensed: the same problem with a Riccati that does not flag it (patched), so it reaches the
+      bounded path and its condensed Hessian (all zeros) fails ``cholesky_ex``;
+    * kkt: every working-set KKT system of that problem is made exactly singular (zeroed), so
+      ``solve_ex`` fails in the active set and again in the final differentiable KKT solve.
+    """
+    from riskmm.ops.mpc import twin
+
+    b, t, bad = 4, 7, 1
+    prob, kw = _planner_like(b, t, seed=21)
+    prob = [a.clone() for a in prob]
+    if where in ("hessian", "condensed"):
+        prob[1][bad] = 0.0
+        prob[2][bad] = -RIDGE * torch.eye(2, dtype=torch.float64)
+    if where == "condensed":
+        riccati = twin._riccati
+
+        def blind_riccati(*args):  # misses the zero Hessian: pd, U = 0 (which violates u_min)
+            x, u, pd = riccati(*args)
+            nan = ~torch.isfinite(u).flatten(1).all(1)
+            u = torch.where(nan[:, None, None], torch.zeros_like(u), u)
+            x = torch.where(nan[:, None, None], twin._rollout(args[0], u, *args[-2:]), x)
+            return x, u, torch.ones_like(pd)
+
+        monkeypatch.setattr(twin, "_riccati", blind_riccati)
+        kw["u_min"] = [0.1, -0.3]  # U = 0 violates it: problem `bad` enters the active set
+    if where == "kkt":
+        solve_ex = torch.linalg.solve_ex
+
+        def singular_for_bad(a, rhs, **k):
+            if a.shape[0] == b:  # every problem is bounded here, so row `bad` is problem `bad`
+                a = a.clone()
+                a[bad] = 0.0
+            return solve_ex(a, rhs, **k)
+
+        monkeypatch.setattr(torch.linalg, "solve_ex", singular_for_bad)
+    gen = torch.Generator().manual_seed(4)
+    wx = torch.randn(b, t, 4, generator=gen, dtype=torch.float64)
+    wu = torch.randn(b, t, 2, generator=gen, dtype=torch.float64)
+    ins = [a.clone().requires_grad_() for a in prob]
+    with pytest.warns(RuntimeWarning, match="1 of 4 problems have a Hessian that is not positive"):
+        x, u, status = mpc_solve_torch(*ins, **kw, return_status=True)
+    assert status.tolist() == [STATUS_OK] * bad + [STATUS_NOT_PD] + [STATUS_OK] * (b - bad - 1)
+    assert bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
+    assert torch.equal(x[bad, 0], prob[0][bad])
+    grads = _grads(ins, x, u, wx, wu)
+    for gr in grads:
+        assert bool(torch.isfinite(gr).all())
+        assert bool((gr[bad] == 0).all())
+    monkeypatch.undo()
+    for i in [k for k in range(b) if k != bad]:
+        one = [a[i : i + 1].clone().requires_grad_() for a in prob]
+        kw_i = dict(kw, v_max=kw["v_max"][i : i + 1])
+        xi, ui, st = mpc_solve_torch(*one, **kw_i, return_status=True)
+        assert st.tolist() == [STATUS_OK]
+        assert rel_err(x[i].detach(), xi[0].detach()) <= 1e-12
+        assert rel_err(u[i].detach(), ui[0].detach()) <= 1e-12
+        alone = _grads(one, xi, ui, wx[i : i + 1], wu[i : i + 1])
+        for g_batch, g_alone in zip(grads, alone, strict=True):
+            assert rel_err(g_batch[i : i + 1], g_alone) <= 1e-10
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_backend_torch_equals_backend_rust(bounded):
+    """backend="torch" (the twin, any device) and backend="rust" agree to 1e-6 (relative) on a
+    random planner-like batch, forward and every input's gradient, in float32 as the model runs."""
+    b, t = 32, 7
+    prob, kw = _planner_like(b, t, seed=3, dtype=torch.float32)
+    kw = kw if bounded else {}
+    gen = torch.Generator().manual_seed(6)
+    wx, wu = torch.randn(b, t, 4, generator=gen), torch.randn(b, t, 2, generator=gen)
+    out = {}
+    for backend in BACKENDS:
+        ins = [a.clone().requires_grad_() for a in prob]
+        x, u, status = mpc_solve(*ins, **kw, backend=backend, return_status=True)
+        assert bool((status == STATUS_OK).all())
+        out[backend] = [x.detach(), u.detach(), *_grads(ins, x, u, wx, wu)]
+    if bounded:  # the bounds bind: this compares the active-set paths too
+        assert bool((out["rust"][1][..., 0] >= 0.6 - 1e-6).any())
+    for a, c in zip(out["rust"], out["torch"], strict=True):
+        assert rel_err(a.double(), c.double()) <= 1e-6
+
+
+def test_bad_backend_name_is_a_value_error_naming_it():
+    prob = make_problem(2, 4, seed=0)
+    for name in ("gpu", "Rust", "", None):
+        with pytest.raises(ValueError, match=rf"^backend: .*got {re.escape(repr(name))}$"):
+            mpc_solve(*prob, backend=name)
+
+
+def test_auto_backend_and_the_round_trip_copies():
+    """auto is Rust on the CPU (bit-equal to backend="rust"); AUTO_DEVICE_BACKEND is a real
+    backend; the round trip's packed copy (here CPU -> CPU, the same code) is differentiable and
+    gives each input its own gradient."""
+    from riskmm.ops.mpc import AUTO_DEVICE_BACKEND
+    from riskmm.ops.mpc import BACKENDS as OP_BACKENDS
+    from riskmm.ops.mpc.rust import pack_to, to_host
+
+    assert AUTO_DEVICE_BACKEND in ("rust", "torch") and set(OP_BACKENDS) == {"auto", *BACKENDS}
+    prob = make_problem(3, 7, seed=2)
+    a = mpc_solve(*prob)
+    c = mpc_solve(*prob, backend="rust")
+    assert torch.equal(a[0], c[0]) and torch.equal(a[1], c[1])
+    ins = [p.clone().requires_grad_() for p in prob]
+    ts = to_host(dict(zip(["x0", "Q", "R", "g", "h", "v_ref", "wheelbase"], ins, strict=True)))
+    for (k, v), src in zip(ts.items(), ins, strict=True):
+        assert v.shape == src.shape and v.is_contiguous() and torch.equal(v, src), k
+    x, u = pack_to([ts["Q"].sum((-1, -2)), 2 * ts["h"]], torch.device("cpu"))
+    (x.sum() + (u * 3).sum()).backward()
+    assert torch.equal(ins[1].grad, torch.ones_like(ins[1]))
+    assert torch.equal(ins[4].grad, torch.full_like(ins[4], 6.0))
+    assert ins[0].grad is None or bool((ins[0].grad == 0).all())
+
+
+def test_model_config_mpc_backend_reaches_the_planner():
+    from riskmm.config import ModelConfig
+    from riskmm.models.planner import MPCPlanner
+
+    assert ModelConfig().mpc_backend == "auto"
+    with pytest.raises(ValueError, match="^mpc_backend: .*'gpu'"):
+        ModelConfig(mpc_backend="gpu")
+    prob, _ = _planner_like(5, 7, seed=9, dtype=torch.float32)
+    cost = {"Q": prob[1], "R": prob[2], "g": prob[3], "h": prob[4]}
+    speed, size = prob[0][:, 1], torch.tensor([[4.5, 1.8]]).expand(5, 2)
+    plans = {}
+    for backend in ("auto", "rust", "torch"):
+        planner = MPCPlanner(ModelConfig(mpc_backend=backend))
+        assert planner.backend == backend
+        plans[backend] = planner(cost, speed, size)["plan"]
+    assert torch.equal(plans["auto"], plans["rust"])
+    assert rel_err(plans["torch"].double(), plans["rust"].double()) <= 1e-6

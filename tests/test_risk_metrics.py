@@ -185,3 +185,29 @@ def test_paired_holds_only_when_the_interval_of_the_difference_excludes_zero():
     assert not p["held"]
     p = paired(1.0, 2.0, np.full(100, np.nan), base, lower=True)
     assert not p["held"] and all(math.isnan(v) for v in p["ci95"])
+
+
+def test_the_batch_form_equals_the_per_vehicle_form_on_a_toy_batch():
+    from riskmm.config import load_config
+    from riskmm.data import toy_batch
+    from riskmm.models.risk_map import cell_centres
+
+    cfg = load_config("demo")
+    batch = toy_batch(cfg.data, batch_size=3, agents=2, boxes=8, seed=7)
+    centres = cell_centres(cfg.data.bev_grid())
+    path, pv, agents, av, sample = R.vehicle_paths_and_agents(batch)
+    per_vehicle = R.conflict_cells(path, pv, agents[sample], av[sample], centres)
+    batched = R.batch_conflict_cells(batch, centres)
+    assert batched.shape == (int(batch["veh_mask"].sum()), centres.shape[0])
+    assert batched.any()
+    torch.testing.assert_close(batched, per_vehicle)
+    # and the ego's row against the brute force
+    e = 0
+    want = _brute_conflict(
+        path[e].numpy(),
+        pv[e].numpy(),
+        agents[sample[e]].numpy(),
+        av[sample[e]].numpy(),
+        centres.numpy(),
+    )
+    np.testing.assert_array_equal(batched[e].numpy(), want)

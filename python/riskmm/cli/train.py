@@ -18,8 +18,9 @@ def add_parser(sub) -> None:
         "end to end (train.end_to_end), on DIR/train. Writes RUN/config.yaml, RUN/log.jsonl, "
         "RUN/tb/ and RUN/checkpoints/{last,stage1,stage2}.pt. Exit codes: 2 bad input, 3 "
         "non-finite loss (last.pt stays the last good checkpoint), 143 stopped by SIGTERM "
-        "(continue with --resume). Multi-GPU / multi-process: torchrun --nproc_per_node=N -m "
-        "riskmm train ...",
+        "(continue with --resume). With train.eval_every=N the validate split is evaluated "
+        "every N steps and RUN/checkpoints/best.pt kept by train.select_metric. Multi-GPU / "
+        "multi-process: torchrun --nproc_per_node=N -m riskmm train ...",
     )
     p.add_argument("--config", default="demo", help="shipped config name (demo, paper) or YAML")
     p.add_argument("--data", required=True, metavar="DIR", help="data set root")
@@ -36,6 +37,13 @@ def add_parser(sub) -> None:
         "--resume",
         action="store_true",
         help="continue RUN from checkpoints/last.pt (its config; --set still applies)",
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="CKPT",
+        help="start a fresh run from CKPT's model weights only (fresh optimiser and schedule, "
+        "step 0; the config is --config / --set's, and CKPT's weights must fit its model)",
     )
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if present)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -56,6 +64,8 @@ def run_cli(args, model_factory: Callable[[Config], nn.Module] | None = None) ->
 def _run(args, model_factory) -> int:
     from riskmm.engine import resume_config, setup_distributed, train
 
+    if args.resume and args.init is not None:
+        raise ValueError("--init CKPT starts a fresh run: it cannot be combined with --resume")
     if args.resume:
         cfg = resume_config(args.out, args.set)
     else:
@@ -67,6 +77,7 @@ def _run(args, model_factory) -> int:
             args.out,
             data_dir=args.data,
             resume=args.resume,
+            init_checkpoint=args.init,
             model_factory=model_factory,
             progress=not args.no_progress,
             dist=dist,

@@ -41,6 +41,7 @@ import json
 import multiprocessing
 import os
 import time
+import weakref
 import zlib
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -58,9 +59,9 @@ ENV_VAR = "RISKMM_INDEX_CACHE"
 RACY_NS = 2_000_000_000  # files modified this recently are not trusted to a cache file
 _MAGIC = b"RISKMMIX"
 _OFF = ("0", "false", "off", "no")
-# Parsing in processes pays off from this many files on (fork + results sent back otherwise
-# dominate).
-_PARALLEL_MIN_FILES = 200
+# Parsing in processes pays off from this many files on (~0.7 ms each; below it, starting the
+# processes and sending the results back cost more than they save).
+_PARALLEL_MIN_FILES = 1000
 
 
 def cache_enabled(index_cache: bool | None = None) -> bool:
@@ -91,6 +92,7 @@ class AgentIndex:
         "errors",
         "_rows",
         "_categories",
+        "__weakref__",
     )
 
     def __init__(
@@ -305,9 +307,10 @@ def user_cache_dir() -> Path:
     return Path(base) / "riskmm" / "index"
 
 
-def cache_paths(sc: Scenario) -> list[Path]:
-    """Where a scenario's index is looked for, in order: beside the data, in the user cache."""
-    real = os.path.realpath(sc.path)
+def cache_paths(sc: Scenario, real: str | None = None) -> list[Path]:
+    """Where a scenario's index is looked for, in order: beside the data, in the user cache
+    (named after ``real``, the scenario folder's real path)."""
+    real = os.path.realpath(sc.path) if real is None else real
     name = hashlib.sha256(real.encode("utf-8", "surrogateescape")).hexdigest()[:32]
     return [Path(sc.path) / CACHE_NAME, user_cache_dir() / f"{name}-v{INDEX_VERSION}.bin"]
 
@@ -388,8 +391,8 @@ def decode(data: bytes, key: str) -> dict[int, AgentIndex] | None:
         return None
 
 
-def read_cache(sc: Scenario, key: str) -> dict[int, AgentIndex] | None:
-    for path in cache_paths(sc):
+def read_cache(sc: Scenario, key: str, real: str | None = None) -> dict[int, AgentIndex] | None:
+    for path in cache_paths(sc, real):
         try:
             data = path.read_bytes()
         except OSError:
@@ -400,11 +403,13 @@ def read_cache(sc: Scenario, key: str) -> dict[int, AgentIndex] | None:
     return None
 
 
-def write_cache(sc: Scenario, key: str, agents: dict[int, AgentIndex]) -> Path | None:
+def write_cache(
+    sc: Scenario, key: str, agents: dict[int, AgentIndex], real: str | None = None
+) -> Path | None:
     """Writes the scenario's index atomically (a temporary file, then ``os.replace``) to the
     first place that takes it (:func:`cache_paths`); None if none does."""
     data = encode(key, agents)
-    for path in cache_paths(sc):
+    for path in cache_paths(sc, real):
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -422,6 +427,17 @@ def write_cache(sc: Scenario, key: str, agents: dict[int, AgentIndex]) -> Path |
 
 # ---------------------------------------------------------------------------------------------
 
+# The indexes alive in this process, by (scenario real path, key, agent id): datasets over the same
+# files (other settings, splits built twice) share them instead of reading them again.
+_ALIVE: weakref.WeakValueDictionary[tuple[str, str, int], AgentIndex] = (
+    weakref.WeakValueDictionary()
+)
+
+
+def _alive(real: str, key: str, agent_ids) -> dict[int, AgentIndex] | None:
+    agents = {aid: _ALIVE.get((real, key, aid)) for aid in agent_ids}
+    return None if any(a is None for a in agents.values()) else agents  # type: ignore[return-value]
+
 
 def index_scenarios(
     scenarios: Sequence[Scenario],
@@ -436,13 +452,19 @@ def index_scenarios(
     scan_ns = time.time_ns()
     out: list[dict[int, AgentIndex] | None] = []
     keys: list[tuple[str, int] | None] = []
-    for sc in scenarios:
+    reals = [os.path.realpath(sc.path) for sc in scenarios]
+    for sc, real in zip(scenarios, reals, strict=True):
         try:
             key = scenario_key(sc)
         except OSError:  # a file vanished: parsed below, where its error is reported
             key = None
         keys.append(key)
-        out.append(read_cache(sc, key[0]) if cache and key is not None else None)
+        agents = None
+        if cache and key is not None:
+            agents = _alive(real, key[0], sc.agents) or read_cache(sc, key[0], real)
+            for aid, ai in (agents or {}).items():
+                _ALIVE[(real, key[0], aid)] = ai
+        out.append(agents)
     todo = [i for i, agents in enumerate(out) if agents is None]
     tasks = [
         [(ts, os.fspath(p)) for ts, p in agent.yaml_paths.items()]
@@ -456,7 +478,9 @@ def index_scenarios(
         out[i] = agents
         key = keys[i]
         if cache and key is not None and key[1] < scan_ns - RACY_NS:
-            write_cache(sc, key[0], agents)
+            write_cache(sc, key[0], agents, reals[i])
+            for aid, ai in agents.items():
+                _ALIVE[(reals[i], key[0], aid)] = ai
     return out  # type: ignore[return-value]
 
 

@@ -273,7 +273,7 @@ class V2XSampleDataset(Dataset):
         self.index: list[tuple[int, int, int]] = []  # (scene, ego id, t)
         # With the frame index (the default) no YAML is parsed here once its cache exists (the
         # first time, every YAML of the split is parsed, in parallel). Without it only the frames
-        # the index needs are parsed here (key frames, each sample's delayed frames and their
+        # the samples need are parsed here (key frames, each sample's delayed frames and their
         # history, the ego's nearest raw neighbour for its speed); any other raw 10 Hz frame is
         # parsed when a sample first asks for it (see ``_AgentFrames``).
         parsed = index_scenarios(scenarios) if cache_enabled(index_cache) else None

@@ -129,7 +129,8 @@ _FAST_SCALAR = re.compile(
 _FAST_FLOATS = re.compile(rf"{_FLOAT}(?: *, *{_FLOAT})*").fullmatch  # "1.5, -2.0, 3e-05"
 # YAML 1.1 words PyYAML resolves to booleans or null (never strings).
 _YAML_WORDS = frozenset(
-    "yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF null Null NULL".split()
+    "yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF "
+    "null Null NULL".split()
 )
 _SCALARS: dict[str, object] = {}  # converted scalars (class names, ...): immutable values
 _KEYS: dict[str, object] = {}  # converted mapping keys (never floats)

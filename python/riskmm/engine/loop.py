@@ -65,6 +65,7 @@ otherwise a DataLoader with ``train.num_workers`` workers builds them per batch,
 
 from __future__ import annotations
 
+import json
 import math
 import random
 import signal
@@ -78,26 +79,32 @@ import numpy as np
 import torch
 from torch import nn
 
-from riskmm.config import Config
+from riskmm.config import Config, TrainConfig
 from riskmm.engine.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     build_model,
     load_checkpoint,
+    load_weights,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
 from riskmm.engine.distributed import (
     Dist,
+    agree_on_failure,
+    agreed,
     all_reduce_sum,
     average_gradients,
     broadcast_parameters,
+    mark_agreed,
+    raise_agreed,
+    share_failure,
     to_device,
 )
 from riskmm.engine.runlog import RunLog, mpc_failure_count
 from riskmm.engine.source import SampleSource, epoch_batches, load_split
-from riskmm.errors import Interrupted, NonFiniteError, NonFiniteLoss
+from riskmm.errors import CheckpointError, Interrupted, NonFiniteError, NonFiniteLoss
 
 
 def exists(v) -> bool:
@@ -172,6 +179,7 @@ class TrainState:
     params: list[nn.Parameter] = field(default_factory=list)
     frozen: bool = False  # perception frozen (stage 2 with train.freeze_perception)
     cache: FeatureCache | None = None  # F_p per sample under the frozen perception
+    best: dict | None = None  # best.pt's {"metric", "value", "step"} (train.eval_every)
 
     @property
     def stage(self) -> int:
@@ -205,6 +213,7 @@ class TrainState:
             "step": self.step,
             "stage_index": self.stage_idx,
             "stage_step": self.stage_step,
+            "best": dict(self.best) if exists(self.best) else None,
         }
 
 
@@ -276,6 +285,95 @@ def train_step(
     return record, report[-1].item() > 0
 
 
+# ---- validation and best.pt (train.eval_every, train.select_metric)
+
+
+def is_better(value: float, best: dict | None, metric: str) -> bool:
+    """Whether an evaluation with ``value`` of ``metric`` replaces ``best`` (best.pt's entry):
+    the first evaluation always does (even with a NaN value, so that best.pt exists after it);
+    after that only a strictly better finite value (ties keep the earlier checkpoint) in the
+    direction of ``TrainConfig.SELECT_DIRECTION`` does, and a NaN value never does (a NaN best
+    is replaced by any finite value)."""
+    if best is None:
+        return True
+    if not math.isfinite(value):
+        return False
+    old = best["value"]
+    if old is None or not math.isfinite(old):
+        return True
+    return value * TrainConfig.SELECT_DIRECTION[metric] > old * TrainConfig.SELECT_DIRECTION[metric]
+
+
+def _validate_split(data_dir, cfg: Config, progress: bool) -> SampleSource:
+    """The ``validate`` split ``train.eval_every`` evaluates (loaded like the train split)."""
+    if data_dir is None:
+        raise ValueError("train.eval_every: give val_data or data_dir (its validate split)")
+    saved = rng_state()  # building samples must not move the training's random streams
+    try:
+        return load_split(data_dir, "validate", cfg, progress=progress)
+    except ValueError as e:
+        raise ValueError(
+            f"train.eval_every={cfg.train.eval_every} evaluates the 'validate' split: "
+            f"{str(e).strip().splitlines()[0]}"
+        ) from None
+    finally:
+        set_rng_state(saved)
+
+
+def _number(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def validate(
+    state: TrainState, val_data: SampleSource, cfg: Config, dist: Dist, log: RunLog, stage: int
+) -> bool:
+    """Evaluates ``val_data`` (:func:`riskmm.engine.evaluation.evaluate`, no intervals) with the
+    model in eval mode, then restores train mode (and the frozen perception) and every random
+    stream (training continues as without validation); logs ``{"step", "stage", "val_<metric>"
+    ..., "best"}`` to log.jsonl (a non-finite metric as null) and ``val/<metric>`` to
+    TensorBoard; updates ``state.best`` (:func:`is_better`). Returns whether this evaluation is
+    the new best (the caller writes best.pt)."""
+    from riskmm.engine.evaluation import evaluate
+
+    model, metric = state.model, cfg.train.select_metric
+    saved = rng_state()
+    try:
+        result = evaluate(model, val_data, cfg, device=dist.device, n_boot=0, desc="validate")
+    finally:
+        set_rng_state(saved)
+        model.train()
+        if state.frozen:
+            model.freeze_perception(True)
+    metrics = {k: _number(v) for k, v in result["metrics"].items()}
+    if metric not in metrics:
+        raise ValueError(
+            f"train.select_metric={metric}: this model's evaluation has no such metric "
+            f"(it has {', '.join(metrics)})"
+        )
+    better = is_better(metrics[metric], state.best, metric)
+    if better:
+        value = metrics[metric]
+        state.best = {
+            "metric": metric,
+            "value": value if math.isfinite(value) else None,
+            "step": state.step,
+        }
+    if log.enabled:
+        record = {"step": state.step, "stage": stage}
+        record.update({f"val_{k}": v if math.isfinite(v) else None for k, v in metrics.items()})
+        record["best"] = better
+        log.file.write(json.dumps(record) + "\n")
+        log.file.flush()
+        if exists(log.tb):
+            for k, v in metrics.items():
+                if math.isfinite(v):
+                    log.tb.add_scalar(f"val/{k}", v, state.step)
+    return better
+
+
 def _stop_for(error: Exception, at: str) -> Exception:
     """The exception a failed forward / backward stops with: a diverged network hands NaN / inf
     to an op that checks its inputs (the MPC refuses a non-finite Q), the same stop as a
@@ -326,6 +424,8 @@ def train(
     dist: Dist | None = None,
     handle_signals: bool = True,
     init_state: dict | None = None,
+    init_checkpoint=None,
+    val_data: SampleSource | None = None,
     feature_cache: FeatureCache | None = None,
 ) -> TrainResult:
     """Trains per the module docstring and returns the trained model.
@@ -341,20 +441,24 @@ def train(
         init_state: a fresh run starts from these weights where names and shapes match the
             model (e.g. another variant's ``stage1.pt`` model state, to share its scenario
             awareness); the others keep their initialisation (:func:`load_init_state`).
+        init_checkpoint: a fresh run starts from this checkpoint's model weights, which must
+            fit the model of ``cfg`` tensor for tensor (``riskmm train --init``; a fresh
+            optimiser and schedule, step 0). A :class:`CheckpointError` otherwise; not with
+            ``resume``.
+        val_data: the samples ``train.eval_every`` evaluates (default: ``data_dir``'s
+            ``validate`` split; rank 0 only).
         feature_cache: with ``train.freeze_perception`` and ``train.feature_cache``, the F_p
             cache to use in stage 2 (shared between runs that freeze the same perception on the
             same samples, e.g. planner variants warm-started from one ``stage1.pt``); default a
             new one.
 
     Raises:
-        NonFiniteLoss, Interrupted: see the module docstring.
+        NonFiniteLoss, Interrupted: see the module docstring. Under torchrun an exception on
+        one process is raised on every process (:mod:`riskmm.engine.distributed`).
     """
     dist = dist or Dist()
-    run_dir = Path(run_dir)
-    ckpt_dir = run_dir / "checkpoints"
-    tc = cfg.train
-    if exists(tc.num_threads):
-        torch.set_num_threads(tc.num_threads)
+    if exists(cfg.train.num_threads):
+        torch.set_num_threads(cfg.train.num_threads)
 
     # ---- determinism: on the CPU some accumulating index ops (scatter / index_put with
     # accumulate) otherwise sum in a thread-dependent order, and runs drift by an ulp per step.
@@ -362,6 +466,52 @@ def train(
     was_warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
     if dist.device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        return _train(
+            cfg,
+            Path(run_dir),
+            dist,
+            data=data,
+            data_dir=data_dir,
+            resume=resume,
+            model_factory=model_factory,
+            progress=progress,
+            handle_signals=handle_signals,
+            init_state=init_state,
+            init_checkpoint=init_checkpoint,
+            val_data=val_data,
+            feature_cache=feature_cache,
+        )
+    except Exception as e:
+        share_failure(e, dist)  # an error of this process alone: every process stops with it
+        raise
+    finally:
+        torch.use_deterministic_algorithms(was_deterministic, warn_only=was_warn_only)
+
+
+def _train(
+    cfg: Config,
+    run_dir: Path,
+    dist: Dist,
+    *,
+    data,
+    data_dir,
+    resume,
+    model_factory,
+    progress,
+    handle_signals,
+    init_state,
+    init_checkpoint,
+    val_data,
+    feature_cache,
+) -> TrainResult:
+    """:func:`train` after its determinism switch; every process meets the others at start-up,
+    after each forward, in each gradient all-reduce and at the end (the meeting points of
+    :mod:`riskmm.engine.distributed`)."""
+    ckpt_dir = run_dir / "checkpoints"
+    tc = cfg.train
+    if resume and exists(init_checkpoint):
+        raise ValueError("--init starts a fresh run from a checkpoint's weights: not with --resume")
 
     # ---- resume point, seeds, model
     ckpt = load_checkpoint(ckpt_dir / "last.pt") if resume else None
@@ -370,19 +520,32 @@ def train(
     random.seed(tc.seed)
     model = model_factory(cfg).to(dist.device)
     if exists(ckpt):
-        model.load_state_dict(ckpt["model"])
+        load_weights(model, ckpt["model"], ckpt_dir / "last.pt", "the model of its config")
+    elif exists(init_checkpoint):
+        init = load_checkpoint(init_checkpoint)
+        load_weights(model, init["model"], init_checkpoint, "the model of this run's config")
+        del init
     elif exists(init_state):
         load_init_state(model, init_state)
-    broadcast_parameters(model, dist)
     params = [p for p in model.parameters() if p.requires_grad]
 
     if data is None:
         if data_dir is None:
             raise ValueError("train: give data or data_dir")
         data = load_split(data_dir, "train", cfg, progress=progress and dist.main)
+    if tc.eval_every and dist.main and val_data is None:
+        val_data = _validate_split(data_dir, cfg, progress)
     batches_per_epoch = len(epoch_batches(len(data), tc.batch_size, tc.seed, 0, 0, dist.world))
     plan = stage_plan(cfg, batches_per_epoch)
     total_steps = sum(n for _, n in plan)
+    if exists(ckpt) and ckpt["data_order"]["world"] != dist.world:
+        raise CheckpointError(
+            f"{ckpt_dir / 'last.pt'}: written by {ckpt['data_order']['world']} process(es), "
+            f"resumed with {dist.world}: the data order would change (resume with the same "
+            "--nproc_per_node)"
+        )
+    agree_on_failure(dist)  # start-up meeting point: every process set up, or all stop here
+    broadcast_parameters(model, dist)
 
     if dist.main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -394,18 +557,20 @@ def train(
 
     state = TrainState(model=model, optimizer=make_optimizer(), plan=plan, params=params)
     if exists(ckpt):
-        if ckpt["data_order"]["world"] != dist.world:
-            raise ValueError(
-                f"{ckpt_dir / 'last.pt'}: written by {ckpt['data_order']['world']} process(es), "
-                f"resumed with {dist.world}: the data order would change (resume with the same "
-                "--nproc_per_node)"
-            )
         state.step, state.stage_idx = ckpt["step"], ckpt["stage_index"]
         state.stage_step = ckpt["stage_step"]
         state.epoch, state.cursor = ckpt["data_order"]["epoch"], ckpt["data_order"]["batch"]
         if state.stage_idx < len(plan) and state.stage_step < plan[state.stage_idx][1]:
-            state.optimizer.load_state_dict(ckpt["optimizer"])
+            try:
+                state.optimizer.load_state_dict(ckpt["optimizer"])
+            except (ValueError, KeyError, RuntimeError) as e:
+                raise CheckpointError(
+                    f"{ckpt_dir / 'last.pt'}: optimiser state does not fit the model: "
+                    f"{str(e).strip().splitlines()[0][:160] if str(e).strip() else repr(e)}"
+                ) from None
         set_rng_state(ckpt["rng"])
+        best = ckpt.get("best")  # a changed select_metric starts a new selection
+        state.best = best if exists(best) and best.get("metric") == tc.select_metric else None
 
     def save(*names: str) -> None:
         if not dist.main:
@@ -417,32 +582,37 @@ def train(
     # ---- signals: finish the step, checkpoint, stop
     stop = {"signal": 0}
     old_handlers = {}
-    if handle_signals:
-
-        def on_signal(signum, frame):
-            stop["signal"] = signum
-
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            old_handlers[sig] = signal.signal(sig, on_signal)
-
-    if not exists(ckpt):
-        save("last.pt")  # step 0: a good checkpoint exists even if the first steps diverge
+    bar = None
     last_good = state.step
-
-    from tqdm import tqdm
-
-    bar = tqdm(
-        total=total_steps,
-        initial=state.step,
-        desc="train",
-        unit="step",
-        disable=not (progress and dist.main),
-    )
-    model.train()
-    batches = epoch_batches(len(data), tc.batch_size, tc.seed, state.epoch, dist.rank, dist.world)
-    batch_iter = data.batches(batches[state.cursor :])
-    t_start = time.perf_counter()
     try:
+        if handle_signals:
+
+            def on_signal(signum, frame):
+                stop["signal"] = signum
+
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                old_handlers[sig] = signal.signal(sig, on_signal)
+
+        if not exists(ckpt):
+            save("last.pt")  # step 0: a good checkpoint exists even if the first steps diverge
+            if dist.main:  # a best.pt of an earlier run in RUN is not this run's
+                (ckpt_dir / "best.pt").unlink(missing_ok=True)
+
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=total_steps,
+            initial=state.step,
+            desc="train",
+            unit="step",
+            disable=not (progress and dist.main),
+        )
+        model.train()
+        batches = epoch_batches(
+            len(data), tc.batch_size, tc.seed, state.epoch, dist.rank, dist.world
+        )
+        batch_iter = data.batches(batches[state.cursor :])
+        t_start = time.perf_counter()
         while state.stage_idx < len(plan):
             stage, stage_steps = plan[state.stage_idx]
             if state.stage_step >= stage_steps:  # stage done (also: resumed at its end)
@@ -488,30 +658,40 @@ def train(
                 shown = {k: f"{v:.3g}" for k, v in list(terms.items())[:5]}
                 bar.set_postfix(stage=stage, lr=f"{lr:.2e}", **shown)
 
-            # checkpoint
+            # validate (rank 0; best.pt), checkpoint
             stage_end = state.stage_step >= stage_steps
-            if state.step % tc.checkpoint_every == 0 or stage_end or stopping:
-                if not all(bool(torch.isfinite(p).all()) for p in params):
-                    raise NonFiniteLoss(
-                        f"non-finite parameters after step {state.step} (stage {stage})"
-                    )
+            validating = tc.eval_every > 0 and (state.step % tc.eval_every == 0 or stage_end)
+            checkpointing = state.step % tc.checkpoint_every == 0 or stage_end or stopping
+            if (validating or checkpointing) and not all(
+                bool(torch.isfinite(p).all()) for p in params
+            ):  # every process checks its (identical) parameters: an agreed stop
+                raise mark_agreed(
+                    NonFiniteLoss(f"non-finite parameters after step {state.step} (stage {stage})")
+                )
+            if validating and dist.main and validate(state, val_data, cfg, dist, log, stage):
+                save("best.pt")
+            if checkpointing:
                 save("last.pt", *([f"stage{stage}.pt"] if stage_end else []))
                 last_good = state.step
             if stopping:
-                raise Interrupted(
-                    f"stopped by signal at step {state.step}; {ckpt_dir / 'last.pt'} holds it",
-                    signum=stop["signal"] or signal.SIGTERM,
+                raise mark_agreed(
+                    Interrupted(
+                        f"stopped by signal at step {state.step}; {ckpt_dir / 'last.pt'} holds it",
+                        signum=stop["signal"] or signal.SIGTERM,
+                    )
                 )
+        agree_on_failure(dist)  # end meeting point: no process failed after its last step
     except NonFiniteLoss as e:
-        raise NonFiniteLoss(
+        stop_error = NonFiniteLoss(
             f"{e}; {ckpt_dir / 'last.pt'} is the last good checkpoint (step {last_good})"
-        ) from None
+        )
+        raise (mark_agreed(stop_error) if agreed(e) else stop_error) from None
     finally:
         if state.frozen:
             model.freeze_perception(False)
-        bar.close()
+        if exists(bar):
+            bar.close()
         log.close()
-        torch.use_deterministic_algorithms(was_deterministic, warn_only=was_warn_only)
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
     if dist.main and progress:
@@ -527,8 +707,10 @@ __all__ = [
     "TrainResult",
     "TrainState",
     "cosine_lr",
+    "is_better",
     "load_init_state",
     "stage_plan",
     "train",
     "train_step",
+    "validate",
 ]

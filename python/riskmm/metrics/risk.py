@@ -35,39 +35,47 @@ def conflict_cells(
     agents: torch.Tensor,
     agents_valid: torch.Tensor,
     centres: torch.Tensor,
+    sample: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Conflict cells (module docstring) of N vehicles.
 
     Args:
         path: ``[N, K, 2]`` the vehicle's positions, step 0 = now (ego frame, m).
         path_valid: ``[N, K]`` bool (step 0 should be valid).
-        agents: ``[N, A, K, 2]`` the road users of the vehicle's sample, step 0 = now.
-        agents_valid: ``[N, A, K]`` bool; an agent with step 0 invalid is not an agent.
+        agents: ``[N, A, K, 2]`` the road users of each vehicle's sample, step 0 = now; or, with
+            ``sample``, ``[B, A, K, 2]`` per sample (the cell test then runs once per sample).
+        agents_valid: ``[N or B, A, K]`` bool; an agent with step 0 invalid is not an agent.
         centres: ``[H·W, 2]`` cell centres (ego frame).
+        sample: ``[N]`` int64, the sample of each vehicle (None: agents are per vehicle).
 
     Returns:
         ``[N, H·W]`` bool.
     """
-    pv = path_valid.bool()
     av = agents_valid.bool() & agents_valid[..., :1].bool()
-    now_d = (agents[:, :, 0] - path[:, None, 0]).norm(dim=-1)  # [N, A]
-    is_self = now_d < SELF_RADIUS
+    # cells within CELL_RADIUS of each agent (any valid step): [B or N, A, H·W]
+    b_n, n_a, k = agents.shape[:3]
+    if n_a == 0:
+        return torch.zeros(path.shape[0], centres.shape[0], dtype=torch.bool, device=path.device)
+    dc = torch.cdist(agents.flatten(1, 2), centres[None].expand(b_n, -1, -1))  # [B, A·K, H·W]
+    dc = torch.where(av.flatten(1, 2)[..., None], dc, torch.full_like(dc, math.inf))
+    near_cells = dc.unflatten(1, (n_a, k)).amin(2) <= CELL_RADIUS  # [B, A, H·W]
+    if sample is not None:
+        agents, av, near_cells = agents[sample], av[sample], near_cells[sample]
+    pv = path_valid.bool()
+    is_self = (agents[:, :, 0] - path[:, None, 0]).norm(dim=-1) < SELF_RADIUS  # [N, A]
     d = torch.cdist(agents.flatten(1, 2), path)  # [N, A·K, K]
     ok = av.flatten(1, 2)[..., None] & pv[:, None, :]
     d = torch.where(ok, d, torch.full_like(d, math.inf))
-    near_path = d.amin(-1).unflatten(1, agents.shape[1:3]).amin(-1) <= CONFLICT_RANGE  # [N, A]
-    conflict = near_path & ~is_self & av[..., 0]  # [N, A]
-    pos_ok = av & conflict[..., None]  # [N, A, K]
-    dc = torch.cdist(centres[None].expand(agents.shape[0], -1, -1), agents.flatten(1, 2))
-    dc = torch.where(pos_ok.flatten(1, 2)[:, None, :], dc, torch.full_like(dc, math.inf))
-    return dc.amin(-1) <= CELL_RADIUS if dc.shape[-1] else dc.new_zeros(dc.shape[:2], dtype=bool)
+    near_path = d.amin(-1).unflatten(1, (n_a, k)).amin(-1) <= CONFLICT_RANGE  # [N, A]
+    conflict = (near_path & ~is_self & av[..., 0]).to(centres.dtype)  # [N, A]
+    return (conflict[:, None, :] @ near_cells.to(centres.dtype))[:, 0] > 0
 
 
 def vehicle_paths_and_agents(batch: dict) -> tuple[torch.Tensor, ...]:
     """For every packed vehicle of a batch (``veh_mask`` order): its path ``[ΣV, F+1, 2]`` and
-    validity, and its sample's road users ``[ΣV, G+1, F+1, 2]`` and validity: the GT boxes (now
-    and ``gt_future``) and the ego (its GT future; the ego's own box is not among the GT boxes),
-    all in the ego frame."""
+    validity; every sample's road users ``[B, G+1, F+1, 2]`` and validity: the GT boxes (now and
+    ``gt_future``) and the ego (its GT future; the ego's own box is not among the GT boxes), all
+    in the ego frame; and the sample of each vehicle ``[ΣV]``."""
     from riskmm.batch import packed, vehicle_sample
     from riskmm.models.planner import plan_to_ego
 
@@ -96,14 +104,13 @@ def vehicle_paths_and_agents(batch: dict) -> tuple[torch.Tensor, ...]:
     )
     agents = torch.cat([g_path, e_path[:, None]], 1)  # [B, G+1, F+1, 2]
     valid = torch.cat([g_valid, e_valid[:, None]], 1)
-    s = vehicle_sample(batch)
-    return path, path_valid, agents[s], valid[s]
+    return path, path_valid, agents, valid, vehicle_sample(batch)
 
 
 def batch_conflict_cells(batch: dict, centres: torch.Tensor) -> torch.Tensor:
     """``[ΣV, H·W]`` bool: the conflict cells of every packed vehicle of ``batch``."""
-    path, pv, agents, av = vehicle_paths_and_agents(batch)
-    return conflict_cells(path, pv, agents, av, centres.to(path.dtype))
+    path, pv, agents, av, sample = vehicle_paths_and_agents(batch)
+    return conflict_cells(path, pv, agents, av, centres.to(path.dtype), sample)
 
 
 def lift(risk_map: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
