@@ -15,7 +15,7 @@ from riskmm.models.pillars import PillarVFE
 from riskmm.models.planner import MPCPlanner, planning_loss
 from riskmm.models.prediction_head import PredictionHead
 from riskmm.models.risk_map import RiskMap
-from riskmm.models.riskmm import RiskMM
+from riskmm.models.riskmm import RiskMM, build_planner
 from riskmm.models.temporal_fusion import TemporalFusion
 from riskmm.models.warp import warp_to_ego
 

@@ -74,6 +74,58 @@ def check_grids(config: ModelConfig, data: SampleConfig) -> None:
     )
 
 
+def context_width(cfg: ModelConfig) -> int:
+    """Width of the per-vehicle context the planner reads besides F_r: the speed (/10 m/s) and,
+    with ``route_command``, the command (one-hot). 0 in the paper's configuration (no lever on),
+    where the cost map reads F_r alone."""
+    if not (cfg.route_command or cfg.risk_geometry or cfg.cost_param == "residual"):
+        return 0
+    return 1 + (3 if cfg.route_command else 0)
+
+
+def build_planner(
+    cfg: ModelConfig, grid, future: int, context: int
+) -> tuple[RiskMap | None, CostMap | None, nn.Module]:
+    """The planning stage ``model.planner`` names, as ``(risk_map, cost_map, planner)``: the
+    one place that reads the string. ``"mpc"``: risk map + cost map + :class:`MPCPlanner`;
+    ``"cnn"`` / ``"cnn_residual"``: :class:`CNNPlanner` (direct regression / correction of the
+    constant-velocity rollout); ``"modular"``: :class:`ModularPlanner`. ``future``: planned
+    poses (``data.future``); ``context``: :func:`context_width`."""
+    if cfg.planner == "mpc":
+        risk_map = RiskMap(
+            cfg.channels,
+            cfg.risk_heads,
+            grid,
+            feature=cfg.risk_feature,
+            context=2 + context if cfg.risk_geometry else 0,
+            geometry=cfg.risk_geometry,
+        )
+        cost_map = CostMap(
+            cfg.channels,
+            steps=future + 1,
+            hidden=cfg.cost_hidden,
+            r_floor=cfg.r_floor,
+            q_floor=cfg.q_floor,
+            extra=context + (GEOMETRY_DIM if cfg.risk_geometry else 0),
+            param=cfg.cost_param,
+            scale=cfg.cost_scale,
+            dt=KEY_DT,
+        )
+        return risk_map, cost_map, MPCPlanner(cfg)
+    if cfg.planner in ("cnn", "cnn_residual"):
+        cnn = CNNPlanner(
+            cfg,
+            grid,
+            steps=future,
+            residual=cfg.planner == "cnn_residual",
+            extra=3 if cfg.route_command else 0,
+        )
+        return None, None, cnn
+    if cfg.planner == "modular":
+        return None, None, ModularPlanner(cfg, steps=future + 1)
+    raise ValueError(f"model.planner: unknown planner {cfg.planner!r}")
+
+
 class RiskMM(nn.Module):
     """The RiskMM model (module docstring).
 
@@ -136,50 +188,14 @@ class RiskMM(nn.Module):
         # --- risk recognition and planning ---
         self.occupancy_head = OccupancyHead(cfg, self.grid, steps=data.future + 1)
         self.flow_head = FlowHead(cfg, self.grid, steps=data.future)
-        self.risk_map = self.cost_map = None
-        ctx = self.context_width
-        if cfg.planner == "mpc":
-            self.risk_map = RiskMap(
-                c,
-                cfg.risk_heads,
-                self.grid,
-                feature=cfg.risk_feature,
-                context=2 + ctx if cfg.risk_geometry else 0,
-                geometry=cfg.risk_geometry,
-            )
-            extra = ctx + (GEOMETRY_DIM if cfg.risk_geometry else 0)
-            self.cost_map = CostMap(
-                c,
-                steps=data.future + 1,
-                hidden=cfg.cost_hidden,
-                r_floor=cfg.r_floor,
-                q_floor=cfg.q_floor,
-                extra=extra,
-                param=cfg.cost_param,
-                scale=cfg.cost_scale,
-                dt=KEY_DT,
-            )
-            self.planner: nn.Module = MPCPlanner(cfg)
-        elif cfg.planner in ("cnn", "cnn_residual"):
-            self.planner = CNNPlanner(
-                cfg,
-                self.grid,
-                steps=data.future,
-                residual=cfg.planner == "cnn_residual",
-                extra=3 if cfg.route_command else 0,
-            )
-        else:
-            self.planner = ModularPlanner(cfg, steps=data.future + 1)
+        self.risk_map, self.cost_map, self.planner = build_planner(
+            cfg, self.grid, data.future, context_width(cfg)
+        )
 
     @property
     def context_width(self) -> int:
-        """Width of the per-vehicle context the planner reads besides F_r: the speed (/10 m/s)
-        and, with ``route_command``, the command (one-hot). 0 in the paper's configuration (no
-        lever on), where the cost map reads F_r alone."""
-        cfg = self.config
-        if not (cfg.route_command or cfg.risk_geometry or cfg.cost_param == "residual"):
-            return 0
-        return 1 + (3 if cfg.route_command else 0)
+        """Width of the per-vehicle planner context (:func:`context_width`)."""
+        return context_width(self.config)
 
     def vehicle_context(self, batch: dict) -> torch.Tensor | None:
         """``[B, V, context_width]`` (see :attr:`context_width`), or None when it is 0."""
@@ -295,7 +311,7 @@ class RiskMM(nn.Module):
         veh_mask = batch["veh_mask"].bool()
         speed, size = batch["veh_speed"], batch["veh_size"]
         ctx = self.vehicle_context(batch)  # [B, V, k] or None
-        if self.config.planner == "mpc":
+        if isinstance(self.planner, MPCPlanner):
             query_ctx = None
             if self.risk_map.context is not None:
                 yaw = batch["veh_pose"][..., 2:3]
@@ -311,7 +327,7 @@ class RiskMM(nn.Module):
             cost = self.cost_map(f_r, torch.cat(extra, -1) if extra else None, speed[veh_mask])
             planned = self.planner(cost, speed[veh_mask], size[veh_mask])
             out.update(risk_map=w_r, cost=cost, plan=planned["plan"], plan_status=planned["status"])
-        elif self.config.planner in ("cnn", "cnn_residual"):
+        elif isinstance(self.planner, CNNPlanner):
             cmd = None if ctx is None else ctx[veh_mask][:, 1:]
             out["plan"] = self.planner(f_p, batch["veh_pose"], veh_mask, speed, cmd)
         else:
