@@ -5,6 +5,11 @@ and 2 workers; next to the padded-pillar path it replaced (issue 8: the same sam
 of RESULTS.md.
 
     PYTHONPATH=python python benches/data.py [--source synth|fixture] [--scenes 1]
+
+``--startup`` measures only the dataset's start-up instead (construction with and without the
+frame index, riskmm.data.index; each in a fresh process) and prints it (RESULTS.md untouched):
+
+    PYTHONPATH=python python benches/data.py --startup [--scenes 30] [--data DIR]
 """
 
 from __future__ import annotations
@@ -104,12 +109,22 @@ def write_fixture(root: Path, scenes: int, points: int, seed: int = 0) -> str:
     return f"fixture ({scenes} straight-road scenes, 4 agents, {points} points per cloud)"
 
 
-def write_synth(root: Path, scenes: int, seed: int = 0) -> str:
+def write_synth(root: Path, scenes: int, seed: int = 0, small_lidar: bool = False) -> str:
+    from dataclasses import replace
+
     from riskmm.data.synth import SynthConfig, generate_dataset
 
     cfg = SynthConfig(split=(1.0, 0.0, 0.0))
+    what = "default SynthConfig"
+    if small_lidar:  # the frame YAMLs are the same; the clouds cheaper to ray-cast
+        cfg = replace(
+            cfg,
+            cav_lidar=replace(cfg.cav_lidar, beams=16, azimuths=512),
+            infra_lidar=replace(cfg.infra_lidar, beams=16, azimuths=512),
+        )
+        what += " with 16 x 512 LiDARs"
     generate_dataset(root, scenes, seed, config=cfg, progress=False)
-    return f"`riskmm synth` ({scenes} scene(s), seed {seed}, default SynthConfig, all train)"
+    return f"`riskmm synth` ({scenes} scene(s), seed {seed}, {what}, all train)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,6 +246,82 @@ def throughput(ds, workers: int, batch: int, passes: int, collate_fn) -> tuple[f
     return n / secs, cpu / (n + first)
 
 
+# ---------------------------------------------------------------------------------------------
+# Start-up: building the dataset, with and without the frame index (riskmm.data.index)
+
+_STARTUP_CHILD = r"""
+import json, resource, sys, time
+t0 = time.perf_counter()
+from riskmm.data import SampleConfig, V2XSampleDataset
+t_import = time.perf_counter() - t0
+root, mode = sys.argv[1], sys.argv[2]
+cfg = SampleConfig(delay_ms=300, pos_noise_std=0.2) if mode == "other" else SampleConfig()
+cpu = lambda who: sum(resource.getrusage(who)[:2])
+c0 = cpu(resource.RUSAGE_SELF)
+t0 = time.perf_counter()
+ds = V2XSampleDataset(root, "train", cfg, index_cache=mode != "off")
+wall = time.perf_counter() - t0
+print(json.dumps({"n": len(ds), "wall": wall, "cpu": cpu(resource.RUSAGE_SELF) - c0,
+                  "cpu_workers": cpu(resource.RUSAGE_CHILDREN), "import": t_import}))
+"""
+
+
+def startup(root: Path, what: str) -> None:
+    """Prints the construction time of ``V2XSampleDataset(root, "train")`` (fresh process each:
+    what each torchrun rank and sweep setting pays): without the index, then the first build of
+    the index (every frame YAML parsed, cache files written), then with the cache, then with the
+    cache and another SampleConfig (as a sweep setting)."""
+    import glob
+    import json
+    import subprocess
+
+    from riskmm.data.index import CACHE_NAME, RACY_NS
+
+    yamls = glob.glob(os.path.join(root, "train", "*", "*", "*.yaml"))
+    for p in glob.glob(os.path.join(root, "train", "*", CACHE_NAME)):
+        os.unlink(p)
+    # Files modified within RACY_NS of the scan are not written to the cache: let them age.
+    newest = max(os.stat(p).st_mtime_ns for p in yamls)
+    time.sleep(max(0.0, (newest + RACY_NS - time.time_ns()) / 1e9 + 0.1))
+    env = dict(os.environ, XDG_CACHE_HOME=tempfile.mkdtemp(prefix="riskmm_bench_xdg_"))
+    rows = []
+    for mode, label in (
+        ("off", "no index (index_cache=False: the YAMLs it needs parsed)"),
+        ("on", "first, index built (every YAML parsed, cache files written)"),
+        ("on", "second (cache read)"),
+        ("on", "third (cache read)"),
+        ("other", "cache read, another SampleConfig (delay 300 ms, pose noise)"),
+    ):
+        out = subprocess.run(
+            [sys.executable, "-c", _STARTUP_CHILD, str(root), mode],
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+        r = json.loads(out.strip().splitlines()[-1])
+        rows.append((label, r))
+    n = rows[0][1]["n"]
+    cmd = "PYTHONPATH=python python benches/data.py " + " ".join(sys.argv[1:])
+    print(f"\n## data: start-up (not written to RESULTS.md)\n\nCommand: `{cmd.strip()}`")
+    print(
+        f"Machine: {machine()}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} "
+        f"cores at the end\nData: {what}; {n} samples, {len(yamls)} frame YAMLs "
+        f"({len(yamls) / n:.1f} per sample); each construction in a fresh process (the import, "
+        f"~{statistics.median(r['import'] for _, r in rows):.1f} s, not counted)\n"
+    )
+    print("| construction | wall s | ms / sample | CPU s (main + index workers) |")
+    print("|---|---:|---:|---:|")
+    for label, r in rows:
+        cpu = f"{r['cpu']:.2f}" + (f" + {r['cpu_workers']:.2f}" if r["cpu_workers"] else "")
+        print(f"| {label} | {r['wall']:.2f} | {1e3 * r['wall'] / r['n']:.2f} | {cpu} |")
+    first, second = rows[1][1], rows[2][1]
+    print(
+        f"\nGoals: first <= 5 ms per sample (got {1e3 * first['wall'] / n:.2f}), second <= 1 ms "
+        f"per sample (got {1e3 * second['wall'] / n:.2f})."
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--source", choices=("synth", "fixture"), default="synth")
@@ -240,7 +331,21 @@ def main() -> None:
     ap.add_argument("--passes", type=int, default=1, help="epochs per throughput run")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved throughput runs")
     ap.add_argument("--no-padded", action="store_true", help="skip the old padded-pillar path")
+    ap.add_argument(
+        "--startup", action="store_true", help="only the start-up (dataset construction) section"
+    )
+    ap.add_argument("--data", type=Path, help="--startup on this existing set (train split)")
     args = ap.parse_args()
+    if args.startup:
+        if args.data is not None:
+            return startup(args.data, f"{args.data} (given)")
+        tmp = Path(tempfile.mkdtemp(prefix="riskmm_bench_data_"))
+        try:
+            scenes = args.scenes if "--scenes" in sys.argv else 30
+            startup(tmp, write_synth(tmp, scenes, small_lidar=True))
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return
     tmp = Path(tempfile.mkdtemp(prefix="riskmm_bench_data_"))
     try:
         t0 = time.perf_counter()

@@ -672,15 +672,16 @@ def test_bad_yaml_and_skip_bad(scene_root, tmp_path):
 
 @pytest.mark.parametrize("delay_ms", [0, 100, 300])
 def test_only_needed_frames_are_parsed_and_samples_are_unchanged(scene_root, delay_ms, monkeypatch):
-    """Building the dataset parses the key frames and what the samples read from the agents, not
-    every raw frame; the samples equal those built from every frame parsed up front."""
+    """Without the index cache, building the dataset parses the key frames and what the samples
+    read from the agents, not every raw frame; the samples equal those built from every frame
+    parsed up front (the indexed path is tested against both in tests/test_index.py)."""
     import riskmm.data.sample as sample_mod
 
     parsed = []
     real = sample_mod.read_frame
     monkeypatch.setattr(sample_mod, "read_frame", lambda p: parsed.append(p) or real(p))
     cfg = replace(CFG, delay_ms=delay_ms)
-    ds = V2XSampleDataset(scene_root, "train", cfg)
+    ds = V2XSampleDataset(scene_root, "train", cfg, index_cache=False)
     n_yaml = len(list(scene_root.glob("train/*/*/*.yaml")))
     assert n_yaml == 4 * 14 + 52  # agent 2 at 10 Hz
     assert len(parsed) < 4 * 14 + 20  # 56 key frames + few raw ones of CAV 2
