@@ -114,8 +114,17 @@ def test_set_takes_several_pairs_after_one_flag():
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_during_synth_is_one_line_with_its_exit_code(tmp_path, sig, code):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "riskmm", "synth", "--out", str(tmp_path / "d"), "--scenes", "50",
-         "--no-progress"],
+        [
+            sys.executable,
+            "-m",
+            "riskmm",
+            "synth",
+            "--out",
+            str(tmp_path / "d"),
+            "--scenes",
+            "50",
+            "--no-progress",
+        ],
         stderr=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
@@ -130,3 +139,26 @@ def test_a_signal_during_synth_is_one_line_with_its_exit_code(tmp_path, sig, cod
     assert proc.returncode == code, err[-2000:]
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("riskmm synth: "), err[-2000:]
+
+
+def test_the_worker_loader_gives_the_in_memory_batches_in_every_pass(tmp_path_factory):
+    from _tiny_data import tiny_synth
+    from riskmm.data import V2XSampleDataset
+    from riskmm.engine.source import SampleSource
+
+    root = tiny_synth(tmp_path_factory)
+    cfg = load_config("demo")
+    ds = V2XSampleDataset(root, "train", cfg.data)
+    mem = SampleSource(ds, in_memory=True)
+    workers = SampleSource(ds, in_memory=False, num_workers=2)
+    n = len(ds)
+    for lists in ([[0, 1], [2]], [[n - 1], [1, 0]]):  # two passes: the same workers serve both
+        got = list(workers.batches(lists))
+        want = [mem.batch(b) for b in lists]
+        assert len(got) == len(want)
+        for g, w in zip(got, want, strict=True):
+            assert g["index"] == w["index"]
+            for k, v in w.items():
+                if torch.is_tensor(v):
+                    assert torch.equal(g[k], v), k
+    assert workers._loader is not None and workers._loader.persistent_workers

@@ -31,12 +31,22 @@ class SampleSource:
     otherwise each batch is built when asked, by a DataLoader with ``num_workers`` workers when
     iterating with :meth:`batches`."""
 
-    def __init__(self, dataset, *, in_memory: bool, num_workers: int = 0, progress: bool = False):
+    def __init__(
+        self,
+        dataset,
+        *,
+        in_memory: bool,
+        num_workers: int = 0,
+        progress: bool = False,
+        pin_memory: bool = False,
+    ):
         from riskmm.data import collate
 
         self.dataset = dataset
         self.collate = collate
         self.num_workers = num_workers
+        self.pin_memory = bool(pin_memory)
+        self._loader = None  # one DataLoader for every pass: its workers persist
         self.samples: list[dict] | None = None
         if in_memory:
             from tqdm import tqdm
@@ -64,21 +74,47 @@ class SampleSource:
             for indices in lists:
                 yield self.batch(indices)
             return
-        from torch.utils.data import DataLoader
+        if self._loader is None:
+            from riskmm.data import make_loader
 
-        loader = DataLoader(
-            self.dataset,
-            batch_sampler=[list(map(int, b)) for b in lists],
-            collate_fn=self.collate,
-            num_workers=self.num_workers,
-        )
-        yield from loader
+            self._sampler = _BatchLists()
+            self._loader = make_loader(
+                self.dataset,
+                num_workers=self.num_workers,
+                batch_sampler=self._sampler,
+                pin_memory=self.pin_memory,
+            )
+        self._sampler.lists = [list(map(int, b)) for b in lists]
+        yield from self._loader
+
+
+class _BatchLists:
+    """A batch sampler whose batches are set before each pass (the fixed data order), so one
+    DataLoader with persistent workers serves every epoch."""
+
+    def __init__(self):
+        self.lists: list[list[int]] = []
+
+    def __iter__(self):
+        return iter(list(self.lists))
+
+    def __len__(self) -> int:
+        return len(self.lists)
 
 
 def load_split(
-    root: str | os.PathLike, split: str, cfg: Config, *, progress: bool = False
+    root: str | os.PathLike,
+    split: str,
+    cfg: Config,
+    *,
+    progress: bool = False,
+    pin_memory: bool | None = None,
 ) -> SampleSource:
-    """The samples of ``split`` under ``root`` (V2XPnP-Seq layout) for ``cfg.data``."""
+    """The samples of ``split`` under ``root`` (V2XPnP-Seq layout) for ``cfg.data``; batches
+    built by workers go to pinned memory when a GPU is there (``pin_memory=None``), so the
+    training loop's ``non_blocking`` copies overlap with compute."""
+    import torch
+
     from riskmm.data import V2XSampleDataset
 
     dataset = V2XSampleDataset(root, split, cfg.data)
@@ -89,6 +125,7 @@ def load_split(
         in_memory=cfg.train.in_memory,
         num_workers=cfg.train.num_workers,
         progress=progress,
+        pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
     )
 
 
