@@ -363,6 +363,11 @@ class TrainConfig:
     # validate split and keeps checkpoints/best.pt by select_metric (riskmm.engine.loop).
     eval_every: int = 0
     select_metric: str = "ade"
+    # Mixed precision (riskmm.engine.precision): "fp32" (every number as before), "bf16" (CPU or
+    # CUDA autocast) or "fp16" (CUDA autocast with loss scaling); numerically delicate parts stay
+    # float32 (riskmm.models.islands).
+    precision: str = "fp32"
+    PRECISIONS: typing.ClassVar[tuple[str, ...]] = ("fp32", "bf16", "fp16")
 
     #: The metrics ``select_metric`` may name and which way is better: -1 lower, +1 higher.
     #: (``cr_gt`` does not depend on the model and ``risk_entropy`` has no better side.)
@@ -395,6 +400,10 @@ class TrainConfig:
             raise ValueError(
                 f"select_metric: one of {', '.join(self.SELECT_DIRECTION)}, got "
                 f"{self.select_metric!r}"
+            )
+        if self.precision not in self.PRECISIONS:
+            raise ValueError(
+                f"precision: one of {', '.join(self.PRECISIONS)}, got {self.precision!r}"
             )
         for name in ("batch_size", "checkpoint_every"):
             _check_int(name, getattr(self, name), 1)

@@ -74,6 +74,8 @@ class DemoSettings:
     eval_samples: int | None  # test samples evaluated (evenly spaced); None = all
     n_boot: int  # bootstrap resamples for the intervals
     planner_seeds: tuple[int, ...] = field(default=())  # extra seeds of the planner rows
+    seed_rows: tuple[str, ...] = PLANNER_ROWS  # the rows trained with planner_seeds too
+    sweep_every: int = 1  # the robustness sweep evaluates every n-th test sample
 
 
 FULL = DemoSettings(
@@ -99,7 +101,13 @@ FULL = DemoSettings(
     viz_samples=2,
     eval_samples=None,
     n_boot=1000,
-    planner_seeds=(1, 2),
+    # One more seed of stage 2 for riskmm and the two CNN planners (each ~1 minute here); the
+    # budget (20 minutes in all) leaves no room for more.
+    planner_seeds=(1,),
+    seed_rows=("riskmm", "cnn_planner", "cnn_residual"),
+    # 9 perturbed settings build their samples anew: every 2nd test sample (63) keeps the sweep
+    # at ~3 minutes; its clean point is computed on the same 63.
+    sweep_every=2,
 )
 QUICK = DemoSettings(
     scenes=3,
@@ -284,7 +292,7 @@ def run_demo(
         rows[name], ci[name], boots[name] = r["metrics"], r["ci95"], r["bootstrap"]["metrics"]
         results[name] = r
         models[name], runs[name] = res.model, out / "runs" / name
-        if name in PLANNER_ROWS and s.planner_seeds:
+        if name in s.seed_rows and s.planner_seeds:
             seeds[name] = {str(seed): _seed_row(r["metrics"])}
             for extra_seed in s.planner_seeds:
                 t = time.perf_counter()
@@ -344,9 +352,11 @@ def run_demo(
     figs["fig4"] = [os.path.relpath(p, out) for p in viz_paths if "fig4_" in os.path.basename(p)]
     t = time.perf_counter()
 
+    sweep_keep = keep[:: s.sweep_every]
+
     def make_source(c: Config) -> SampleSource:
         return SampleSource(
-            Subset(V2XSampleDataset(out / "data", "test", c.data), keep), in_memory=False
+            Subset(V2XSampleDataset(out / "data", "test", c.data), sweep_keep), in_memory=False
         )
 
     # ego_only encodes the ego's LiDAR alone: pose noise on the other agents never reaches it
@@ -359,8 +369,11 @@ def run_demo(
         grid=s.sweep,
         device=dist.device,
         only={"ego_only": ("delay_ms",)},
-        clean={"riskmm": rows["riskmm"], "ego_only": rows["ego_only"]},
+        clean={"riskmm": rows["riskmm"], "ego_only": rows["ego_only"]}
+        if s.sweep_every == 1
+        else None,
     )
+    sw["samples"] = len(sweep_keep)
     timing["sweep"] = time.perf_counter() - t
     plot_sweep(sw, figures / "robustness.png")
     figs["robustness"] = "figures/robustness.png"
@@ -387,6 +400,7 @@ def run_demo(
             "bootstrap_resamples": s.n_boot,
             "levers": _levers(base),
             "planner_seeds": [seed, *s.planner_seeds] if s.planner_seeds else [seed],
+            "sweep_samples": len(sweep_keep),
         },
     }
     (out / "report.json").write_text(json.dumps(json_safe(report), indent=2))

@@ -131,7 +131,7 @@ def average_gradients(params: Sequence[nn.Parameter], dist: Dist, failed: bool =
     for i, p in enumerate(params):
         n = p.numel()
         if seen[i] > 0:
-            p.grad = (buf[offset : offset + n]).view_as(p).clone()
+            p.grad = (buf[offset : offset + n] / dist.world).view_as(p).clone()
         offset += n
     return False
 

@@ -30,10 +30,33 @@ optimiser step: ``step`` counting from 1 across both stages, ``stage``, ``lr``, 
 total), ``loss_<term>`` per term, ``grad_norm``, and ``mpc_failures`` when the model reports
 them); TensorBoard scalars under ``tb/``; ``checkpoints/last.pt`` every ``train.checkpoint_every``
 steps, at each stage end and on SIGTERM, plus ``checkpoints/stage1.pt`` / ``stage2.pt`` at the
-stage ends. Checkpoints are written atomically (temporary file, fsync, rename, fsync of the
-folder) and hold the model, optimiser, schedule, data order and RNG states (torch, numpy, python,
-CUDA), all loadable with ``torch.load(weights_only=True)``. A fresh run also writes ``last.pt`` at
-step 0, so a run that diverges early still leaves a loadable, finite checkpoint.
+stage ends (and ``checkpoints/best.pt``, below). Checkpoints are written atomically (temporary
+file, fsync, rename, fsync of the folder) and hold the model, optimiser, schedule, data order and
+RNG states (torch, numpy, python, CUDA), all loadable with ``torch.load(weights_only=True)``. A
+fresh run also writes ``last.pt`` at step 0, so a run that diverges early still leaves a
+loadable, finite checkpoint.
+
+Validation (``train.eval_every`` = N > 0; off by default): every N optimiser steps and at each
+stage end, rank 0 evaluates the ``validate`` split (loaded once at the start like the train split;
+missing or empty: a ``ValueError`` naming it) with :func:`riskmm.engine.evaluation.evaluate`
+(no intervals), the model in eval mode; train mode, the frozen perception and every random stream
+are restored afterwards, so the training records are those of a run without validation. log.jsonl
+gets a record ``{"step", "stage", "val_<metric>": ..., "best"}`` (a metric without a finite value
+is null; training records are the ones with ``loss``), TensorBoard ``val/<metric>``.
+``checkpoints/best.pt`` (a full checkpoint of that step) is kept by ``train.select_metric``
+(default ``ade``), in the direction of ``TrainConfig.SELECT_DIRECTION`` (lower is better for
+``ade``, ``cr``, ``box_collision_rate``, ``latency_ms``, ``bits_per_frame``; higher for ``ap@*``,
+``epa``, ``occupancy_auc``, ``soft_iou``, ``risk_lift``): the first evaluation always writes it
+(even with a NaN value, so a best.pt exists after it); later only a strictly better finite value
+replaces it (a tie keeps the earlier checkpoint, a NaN never replaces; a NaN best gives way to
+any finite value) (:func:`is_better`). Every checkpoint stores ``best`` = ``{"metric", "value"
+(None for NaN), "step"}``, and a resume restores it (a resume with another ``select_metric``
+starts a new selection). A fresh run removes a ``best.pt`` left in RUN by an earlier run.
+
+Warm start (``riskmm train --init CKPT``, ``train(init_checkpoint=...)``): a fresh run (step 0,
+fresh optimiser and schedule, the config given, not CKPT's) whose model starts from CKPT's
+weights, which must fit that model tensor for tensor; a missing, foreign or unfitting CKPT is a
+:class:`riskmm.errors.CheckpointError` naming it (exit 2). Not with ``--resume``.
 
 Resume (``--resume``): loads ``checkpoints/last.pt`` and its config (``--set`` overrides still
 apply, e.g. to extend ``train.steps_stage2``), cuts ``log.jsonl`` back to the checkpoint's step
@@ -45,7 +68,12 @@ refuses NaN / inf inputs inside the model, e.g. the MPC's cost weights) ends tra
 with :class:`NonFiniteLoss` (the CLI prints one line and exits 3); ``last.pt`` is not overwritten,
 so it stays the last good one. SIGTERM (and SIGINT) finish the current step, write ``last.pt`` and
 end with :class:`Interrupted` (the CLI exits 143). Under torchrun the stop decision is agreed by
-all processes (it rides on the per-step loss all-reduce), so no process waits on a dead peer.
+all processes (it rides on the per-step loss all-reduce), so no process waits on a dead peer; and
+an exception on one process (in the forward, the backward, data loading, rank 0's validation or
+checkpoint writing, start-up) is taken to the next meeting point, where every process raises
+(:mod:`riskmm.engine.distributed`: after start-up, after each forward, inside the gradient
+all-reduce, after the last step). A checkpoint written by another number of processes is refused
+on resume (the data order would change).
 
 Distributed (``torchrun --nproc_per_node=N -m riskmm train ...``): torch.distributed with gloo on
 the CPU and nccl on GPUs. Every process builds the same model from the same seed (parameters are
@@ -225,7 +253,9 @@ def train_step(
     ``lr``) and whether any process asked to stop (the flag rides on the loss all-reduce).
 
     Raises :class:`NonFiniteLoss` on a non-finite loss, gradient norm, or an op inside the model
-    that refused a non-finite value (:class:`riskmm.errors.NonFiniteError`)."""
+    that refused a non-finite value (:class:`riskmm.errors.NonFiniteError`). Under torchrun an
+    exception in one process's forward or backward is raised on every process (the others get
+    its first line; :func:`riskmm.engine.distributed.raise_agreed`)."""
     model, optimizer, params, tc = state.model, state.optimizer, state.params, cfg.train
     at = f"step {state.step + 1} (stage {stage})"
     failure = None

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from riskmm.grid import BevGrid
+from riskmm.models.islands import float32_island
 from riskmm.models.planner import SELF_RADIUS, MPCPlanner, constant_velocity_plan
 from riskmm.models.risk_map import cell_centres
 
@@ -110,6 +111,7 @@ class CNNPlanner(nn.Module):
         out = out.reshape(b, c, v, hc, wc).transpose(1, 2)
         return out[veh_mask.bool()]
 
+    @float32_island  # crop positions and poses in metres (riskmm.models.islands)
     def forward(
         self,
         feature: torch.Tensor,

@@ -28,6 +28,8 @@ import math
 import torch
 from torch import nn
 
+from riskmm.models.islands import float32_island
+
 M_MAX = 10.0  # bound on |M_ij| of R = M Mᵀ + r_floor·I (so λ_max(R) ≤ 200 + r_floor)
 INIT_GAIN = 0.01
 N_PARAMS = 14  # 4 Q diagonal, 4 R, 4 g, 2 h (paper: M = 14)
@@ -121,6 +123,7 @@ class CostMap(nn.Module):
             bias[4:8] = torch.tensor(_INIT_M).mul(1 / M_MAX).atanh().mul(M_MAX)
             last.bias.copy_(bias.repeat(steps))
 
+    @float32_island  # float32 Q, R, g, h for ops.mpc_solve (riskmm.models.islands)
     def forward(
         self,
         f_r: torch.Tensor,

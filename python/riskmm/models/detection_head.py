@@ -44,6 +44,7 @@ from riskmm.models.anchors import (
     encode_boxes,
     make_anchors,
 )
+from riskmm.models.islands import float32_island
 from riskmm.ops.geometry import box_iou_bev, nms_bev
 
 SMOOTH_L1_BETA = 1.0 / 9.0
@@ -227,6 +228,7 @@ class DetectionHead(nn.Module):
         """``[B, N, 7]`` boxes of every anchor (yaw before the direction bin), differentiable."""
         return decode_boxes(flatten_anchor_maps(out["box"], self.n_anchor), self.anchors)
 
+    @float32_island
     def loss(
         self, out: dict, batch: dict, targets: DetectionTargets | None = None
     ) -> dict[str, torch.Tensor]:
@@ -252,6 +254,7 @@ class DetectionHead(nn.Module):
         }
 
     @torch.no_grad()
+    @float32_island  # boxes in metres, ops.nms_bev (riskmm.models.islands)
     def decode(self, out: dict) -> list[dict[str, torch.Tensor]]:
         """Detections per sample: anchors scoring ``> score_threshold`` (at most
         ``pre_nms_top_k`` per class), decoded, direction applied (yaw in [-π, π)), rotated NMS

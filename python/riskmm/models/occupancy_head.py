@@ -30,6 +30,7 @@ from torch import nn
 
 from riskmm.config import ModelConfig
 from riskmm.grid import BevGrid
+from riskmm.models.islands import float32_island
 
 OCCUPANCY_STEPS = 7
 FLOW_W_LOW = 0.5  # paper w_l: cells whose GT flow is zero
@@ -112,6 +113,7 @@ class OccupancyHead(nn.Module):
         occ_feature = self.feature(feature)
         return self.logits(occ_feature), occ_feature
 
+    @float32_island
     def loss(self, logits: torch.Tensor, batch: dict) -> dict[str, torch.Tensor]:
         return occupancy_loss(logits, batch)
 
@@ -163,6 +165,7 @@ class FlowHead(nn.Module):
         b, _, h, w = x.shape
         return x.view(b, self.steps, 2, h, w).permute(0, 1, 3, 4, 2)
 
+    @float32_island
     def loss(self, flow: torch.Tensor, batch: dict) -> dict[str, torch.Tensor]:
         return flow_loss(flow, batch)
 

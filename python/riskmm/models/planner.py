@@ -32,6 +32,7 @@ from torch import nn
 from riskmm.batch import packed, vehicle_sample
 from riskmm.frames import KEY_DT as DT  # s per control step
 from riskmm.frames import wrap_angle
+from riskmm.models.islands import float32_island
 from riskmm.ops.mpc import STATUS_OK, mpc_solve
 
 WHEELBASE_RATIO = 0.6  # wheelbase / box length
@@ -109,6 +110,7 @@ class MPCPlanner(nn.Module):
                 return_status=True,
             )
 
+    @float32_island  # ops.mpc_solve takes float32 / float64 (riskmm.models.islands)
     def forward(
         self, cost: dict[str, torch.Tensor], speed: torch.Tensor, size: torch.Tensor
     ) -> dict[str, torch.Tensor]:
@@ -152,6 +154,7 @@ class MPCPlanner(nn.Module):
         return {"plan": plan, "X": x, "U": u, "status": status}
 
 
+@float32_island
 def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
     """RiskMM*'s differentiable collision penalty of ``plan [ΣV, 6, 3]`` (own frames) against the
     other agents' GT futures, a scalar (mean over the planned vehicles).
@@ -225,6 +228,7 @@ def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
     return pen.sum() / n
 
 
+@float32_island
 def planning_loss(
     plan: torch.Tensor,
     batch: dict,

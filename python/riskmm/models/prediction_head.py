@@ -28,6 +28,7 @@ from riskmm.models.detection_head import (
     assign_targets,
     flatten_anchor_maps,
 )
+from riskmm.models.islands import float32_island
 
 FUTURE_STEPS = 6
 
@@ -85,6 +86,7 @@ class PredictionHead(nn.Module):
         flat = flatten_anchor_maps(offsets, self.n_anchor)  # [B, N, S·2]
         return flat.view(*flat.shape[:2], self.steps, 2)
 
+    @float32_island
     def loss(
         self,
         out: torch.Tensor,
@@ -122,6 +124,7 @@ class PredictionHead(nn.Module):
         return {"pred": err.sum() / valid.sum().clamp(min=1)}
 
     @torch.no_grad()
+    @float32_island  # trajectories in metres (riskmm.models.islands)
     def decode(self, offsets: torch.Tensor, detections: list[dict]) -> list[dict]:
         """Adds ``future [K, S, 2]`` (ego frame, m) to each sample's detection dict (from
         ``DetectionHead.decode``): its offsets accumulated from the detected box centre. The

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from riskmm.grid import BevGrid
+from riskmm.models.islands import float32_island
 
 
 class PositionEmbedding(nn.Module):
@@ -169,6 +170,7 @@ class RiskMap(nn.Module):
         out = (w @ val).transpose(1, 2).reshape(b, v, c)
         return self.attn.out_proj(out), w.mean(1)
 
+    @float32_island  # positions, softmax over the cells (riskmm.models.islands)
     def forward(
         self,
         feature: torch.Tensor,

@@ -49,6 +49,7 @@ from riskmm.models.cost_map import CostMap
 from riskmm.models.detection_head import DetectionHead
 from riskmm.models.fusion import build_fusion
 from riskmm.models.interpret import interpret
+from riskmm.models.islands import float32_island
 from riskmm.models.map_encoder import MapEncoder
 from riskmm.models.occupancy_head import FlowHead, OccupancyHead
 from riskmm.models.pillars import PillarVFE
@@ -351,6 +352,7 @@ class RiskMM(nn.Module):
             xy[b] = torch.where(snap[:, None], centres[near], xy[b])
         return xy
 
+    @float32_island  # every loss term in float32 (riskmm.models.islands)
     def loss(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
         """Named loss terms for what ``outputs`` contain, and ``"total"`` (module docstring)."""
         terms: dict[str, torch.Tensor] = {}

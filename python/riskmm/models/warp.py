@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from riskmm.grid import BevGrid
+from riskmm.models.islands import float32_island
 
 
 def ego_to_agent_affine(agent_to_ego: torch.Tensor, grid: BevGrid) -> torch.Tensor:
@@ -37,6 +38,7 @@ def ego_to_agent_affine(agent_to_ego: torch.Tensor, grid: BevGrid) -> torch.Tens
     return torch.cat([a, c[..., None]], -1).float()
 
 
+@float32_island  # the sampling grid in float32 (riskmm.models.islands)
 def warp_to_ego(features: torch.Tensor, agent_to_ego: torch.Tensor, grid: BevGrid) -> torch.Tensor:
     """``features [B, A, C, H, W]`` (each agent's frame) → ``[B, A, C, H, W]`` in the ego frame.
 
@@ -57,6 +59,7 @@ def warp_to_ego(features: torch.Tensor, agent_to_ego: torch.Tensor, grid: BevGri
     return out.view(b, a, c, h, w)
 
 
+@float32_island  # point coordinates in float32 (riskmm.models.islands)
 def project_points_to_ego(
     points: torch.Tensor, point_cloud: torch.Tensor, agent_to_ego: torch.Tensor, history: int
 ) -> torch.Tensor:

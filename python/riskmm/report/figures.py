@@ -159,13 +159,11 @@ def scene_figure(
         xs = np.linspace(x0, x1, conflict.shape[1] + 1)
         ys = np.linspace(y0, y1, conflict.shape[0] + 1)
         xc, yc = 0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1])
-        ax.contour(
-            xc, yc, conflict.astype(float), levels=[0.5], colors="deepskyblue", linewidths=0.8
-        )
-        ax.plot([], [], color="deepskyblue", lw=0.8, label="conflict cells")
+        ax.contour(xc, yc, conflict.astype(float), levels=[0.5], colors="cyan", linewidths=0.9)
+        ax.plot([], [], color="cyan", lw=0.9, label="conflict cells")
     for box in gt_boxes:
         c = _box_corners(box)
-        ax.plot(c[:, 0], c[:, 1], color="cyan", lw=0.5, alpha=0.7)
+        ax.plot(c[:, 0], c[:, 1], color="silver", lw=0.5, alpha=0.7)
     ax.plot(gt_path[:, 0], gt_path[:, 1], "w--", lw=1.4, label="GT ego path")
     ax.plot(plan[:, 0], plan[:, 1], color="lime", lw=1.6, marker="o", ms=2, label="planned")
     ax.set_title("ego risk map (attention over the BEV)", fontsize=9)
@@ -278,7 +276,7 @@ def plot_sweep(
     line per model; x = 0 is the clean setting. ``references`` (name -> metrics) are drawn as
     dashed horizontal lines (models the perturbations cannot affect, e.g. ego-only)."""
     plt = pyplot()
-    keys = [k for k in result if k != "clean"]
+    keys = [k for k in result if isinstance(result[k], dict) and k != "clean"]
     names = list(result["clean"])
     fig, axes = plt.subplots(
         len(keys), len(metrics), figsize=(3.0 * len(metrics), 2.4 * len(keys)), squeeze=False
