@@ -231,8 +231,9 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
         "",
         f"AP@0.5, AP@0.7, EPA, ADE and CR of riskmm and ego_only on {st.get('sweep_samples')} "
         "test samples as one perturbation grows at a time (x = 0 is the clean data): Gaussian "
-        "position noise and heading noise on the other agents' shared poses, and communication delay (the test scenes carry their raw 10 Hz "
-        "frames, so each delay selects the frame sent that long ago). ego_only reads the ego's "
+        "position noise and heading noise on the other agents' shared poses, and communication "
+        "delay (the test scenes carry their raw 10 Hz frames, so each delay selects the frame "
+        "sent that long ago). ego_only reads the ego's "
         "own LiDAR alone: pose noise cannot reach it, so on those axes its curve is its clean "
         "value (dashed); on the delay axis it is evaluated, since a delay changes which agents "
         "contribute labels. Where riskmm falls below ego_only, cooperation no longer pays.",
