@@ -1,5 +1,6 @@
 """riskmm train: data order, schedule, SIGTERM / crash + resume = the uninterrupted run, exit 3 on
-divergence with a loadable last.pt, and two-process (gloo) training with identical replicas.
+divergence with a loadable last.pt, validation with best.pt (train.eval_every), --init, and the
+one-line exit 2 for checkpoints that cannot be resumed. (Two processes: tests/test_distributed.py.)
 
 The loop is exercised with the small stand-in model of tests/_standin.py (same interface as
 riskmm.models.RiskMM) on a tiny synthetic set, through the real CLI code paths."""
@@ -60,8 +61,25 @@ def data(tmp_path_factory):
     return tiny_synth(tmp_path_factory)
 
 
-def _log(run: Path) -> list[dict]:
-    return [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines() if ln]
+def _log(run: Path, *, val: bool = False) -> list[dict]:
+    """The complete records of RUN/log.jsonl (a last line still being written is left out): the
+    training records, or with ``val`` the validation ones."""
+    path = run / "log.jsonl"
+    if not path.exists():
+        return []
+    text = path.read_text()
+    lines = text.split("\n")[:-1]  # only lines that end in a newline are complete
+    records = [json.loads(ln) for ln in lines if ln.strip()]
+    return [r for r in records if ("loss" in r) != val]
+
+
+def _wait_for_steps(run: Path, n: int, proc: subprocess.Popen, timeout: float = 240.0) -> None:
+    """Polls until RUN/log.jsonl holds ``n`` complete training records (generous deadline)."""
+    deadline = time.time() + timeout
+    while len(_log(run)) < n:
+        assert proc.poll() is None, f"the run ended (exit {proc.returncode}) before step {n}"
+        assert time.time() < deadline, f"no {n} logged steps after {timeout:.0f} s"
+        time.sleep(0.05)
 
 
 def _train_cmd(data, run, *extra):
@@ -93,13 +111,14 @@ def test_epoch_batches_cover_every_sample_once_and_split_like_distributed_sample
 
 
 def test_cosine_schedule_and_stage_plan():
-    cfg = load_config("demo", ["train.lr=1e-3", "train.lr_min_ratio=0.05"])
+    steps = ["train.steps_stage1=300", "train.steps_stage2=200"]
+    cfg = load_config("demo", ["train.lr=1e-3", "train.lr_min_ratio=0.05", *steps])
     assert cosine_lr(0, 10, cfg) == pytest.approx(1e-3)
     assert cosine_lr(9, 10, cfg) == pytest.approx(5e-5)
     assert cosine_lr(5, 10, cfg) < cosine_lr(4, 10, cfg)
-    assert stage_plan(cfg, 4) == [(1, 300), (2, 300)]
-    e2e = load_config("demo", ["train.end_to_end=true", "train.epochs_stage1=2"])
-    assert stage_plan(e2e, 4) == [(2, 8 + 300)]
+    assert stage_plan(cfg, 4) == [(1, 300), (2, 200)]
+    e2e = load_config("demo", ["train.end_to_end=true", "train.epochs_stage1=2", *steps])
+    assert stage_plan(e2e, 4) == [(2, 8 + 200)]
 
 
 @pytest.fixture(scope="module")
@@ -109,30 +128,51 @@ def uninterrupted(data, tmp_path_factory):
     return run
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
-def test_stop_then_resume_logs_the_uninterrupted_losses_exactly(data, uninterrupted, tmp_path, sig):
-    run = tmp_path / "run"
+def _stopped_run(data, run: Path, sig: int, *extra: str) -> tuple[subprocess.Popen, str]:
+    """Starts a stand-in run whose 10th training forward waits for a release file, signals it
+    there (9 steps logged, a checkpoint at steps 4 and 8), releases it and waits for its end.
+    No timing window: the run cannot pass step 9 before the test has signalled it."""
+    release = run.parent / f"{run.name}.release"
     proc = subprocess.Popen(
-        [*CLI[:2], "--slow", "0.15", *_train_cmd(data, run)[2:]],
+        [*CLI[:2], "--pause-at", "10", str(release), *_train_cmd(data, run, *extra)[2:]],
         env=ENV,
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.time() + 120
-    while time.time() < deadline:  # stop it in stage 2, after a checkpoint (step 4, 8)
-        if (run / "log.jsonl").exists() and len(_log(run)) >= 9:
-            break
-        time.sleep(0.05)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _wait_for_steps(run, 9, proc)
+        waiting = Path(f"{release}.waiting")
+        deadline = time.time() + 120
+        while not waiting.exists():  # inside step 10's forward, past the step's stop check
+            assert proc.poll() is None and time.time() < deadline, "the run never paused"
+            time.sleep(0.02)
+        assert len(_log(run)) == 9
+        proc.send_signal(sig)
+        time.sleep(0.3)  # the handler runs while the forward still waits
+        release.write_text("go")
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_stop_then_resume_logs_the_uninterrupted_losses_exactly(data, uninterrupted, tmp_path, sig):
+    run = tmp_path / "run"
+    proc, err = _stopped_run(data, run, sig)
     stopped_at = len(_log(run))
-    assert stopped_at < 14, "the run ended before it was stopped"
     if sig == signal.SIGTERM:
-        assert proc.returncode == EXIT_INTERRUPTED
+        # The signal came during step 10; the stop flag rides on step 11's all-reduce.
+        assert proc.returncode == EXIT_INTERRUPTED, err
         assert "--resume" in err
+        assert stopped_at == 11
         assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == stopped_at
     else:  # killed: the last checkpoint is older than the log, which resume cuts back
-        assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] in (4, 8)
+        assert proc.returncode == -signal.SIGKILL
+        assert stopped_at == 9
+        assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 8
     subprocess.run(
         [*CLI, "train", "--data", str(data), "--out", str(run), "--resume", "--no-progress"],
         env=ENV,
@@ -190,47 +230,247 @@ def test_diverging_run_exits_3_with_one_line_and_keeps_a_loadable_last_checkpoin
     assert len(_log(run)) < 14
 
 
-def test_two_process_gloo_training_keeps_the_replicas_identical(data, tmp_path):
+# ---- validation and best.pt (train.eval_every, train.select_metric)
+
+EVAL = ["--set", "train.eval_every=3"]  # evaluations at steps 3, 6, 7 (stage end), 9, 12, 14
+
+
+@pytest.fixture(scope="module")
+def data_val(data, tmp_path_factory):
+    """The tiny set with a validate split (its test scenes)."""
+    root = tmp_path_factory.mktemp("with_validate")
+    (root / "train").symlink_to(data / "train", target_is_directory=True)
+    (root / "validate").symlink_to(data / "test", target_is_directory=True)
+    return root
+
+
+def _expected_best(values: list, steps: list[int], lower: bool) -> tuple[float, int]:
+    """The documented rule, written out independently: the first evaluation, then a strictly
+    better finite value (NaN / None never)."""
+    best = None
+    for v, s in zip(values, steps, strict=True):
+        ok = v is not None and math.isfinite(v)
+        if best is None or (ok and (best[0] is None or (v < best[0] if lower else v > best[0]))):
+            best = (v if ok else None, s)
+    return best
+
+
+def _no_timing(records: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in ("val_latency_ms", "best")} for r in records]
+
+
+@pytest.fixture(scope="module")
+def validated(data_val, tmp_path_factory):
+    run = tmp_path_factory.mktemp("validated")
+    subprocess.run(_train_cmd(data_val, run, *EVAL), env=ENV, check=True, timeout=300)
+    return run
+
+
+def test_validation_logs_metrics_keeps_best_pt_and_leaves_training_unchanged(
+    validated, uninterrupted
+):
+    from riskmm.engine.evaluation import METRICS
+
+    # Evaluation restores train mode, the frozen perception of stage 2 and every random stream:
+    # the training records are the run without validation's, bit for bit.
+    assert _log(validated) == _log(uninterrupted)
+    val = _log(validated, val=True)
+    assert [r["step"] for r in val] == [3, 6, 7, 9, 12, 14]
+    assert [r["stage"] for r in val] == [1, 1, 1, 2, 2, 2]
+    assert all({f"val_{m}" for m in METRICS} <= set(r) for r in val)
+    value, step = _expected_best([r["val_ade"] for r in val], [r["step"] for r in val], True)
+    assert [r["best"] for r in val].index(True) == 0
+    best = load_checkpoint(validated / "checkpoints" / "best.pt")
+    assert best["step"] == step and best["best"] == {"metric": "ade", "value": value, "step": step}
+    assert load_checkpoint(validated / "checkpoints" / "last.pt")["best"] == best["best"]
+    events = b"".join(p.read_bytes() for p in (validated / "tb").iterdir())
+    assert b"val/ade" in events and b"val/ap@0.5" in events
+
+
+def test_resume_restores_the_best_value(data_val, validated, uninterrupted, tmp_path):
+    # ap@0.3 hardly moves on the tiny set: ties keep the earliest checkpoint, and a resume that
+    # forgot the best value would take its first evaluation after the stop (step 12) instead.
     run = tmp_path / "run"
-    prefix = str(tmp_path / "params_rank")
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        # One host: every connection on loopback, so the job never depends on the machine's host
-        # name resolving (it does not in every sandbox; c10d then retries the store for minutes).
-        "--local-addr=127.0.0.1",
-        "--nproc_per_node=2",
-        str(HERE / "_riskmm_standin_cli.py"),
-        "--save-params",
-        prefix,
-        "train",
-        "--data",
-        str(data),
-        "--out",
-        str(run),
-        *STEPS,
+    sel = ["--set", "train.select_metric=ap@0.3"]
+    proc, err = _stopped_run(data_val, run, signal.SIGTERM, *EVAL, *sel)
+    assert proc.returncode == EXIT_INTERRUPTED, err
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 11
+    cmd = [*CLI, "train", "--data", str(data_val), "--out", str(run), "--resume", "--no-progress"]
+    subprocess.run(cmd, env=ENV, check=True, timeout=300)
+    assert _log(run) == _log(uninterrupted)
+    val, ref = _log(run, val=True), _log(validated, val=True)
+    assert _no_timing(val) == _no_timing(ref)
+    value, step = _expected_best([r["val_ap@0.3"] for r in ref], [r["step"] for r in ref], False)
+    best = load_checkpoint(run / "checkpoints" / "best.pt")
+    assert best["step"] == step and best["best"]["value"] == value
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["best"] == best["best"]
+    assert [r["best"] for r in val] == [r["step"] == step for r in val]
+
+
+def test_best_rule_ties_nan_and_directions():
+    from riskmm.config import TrainConfig
+    from riskmm.engine.loop import is_better
+
+    nan = math.nan
+    assert is_better(nan, None, "ade")  # the first evaluation always writes best.pt
+    assert is_better(5.0, {"value": None}, "ade")  # a NaN best gives way to any finite value
+    assert not is_better(nan, {"value": 1.0}, "ade")
+    assert not is_better(1.0, {"value": 1.0}, "ade")  # a tie keeps the earlier checkpoint
+    assert is_better(0.9, {"value": 1.0}, "ade") and not is_better(1.1, {"value": 1.0}, "ade")
+    assert is_better(0.6, {"value": 0.5}, "ap@0.5") and not is_better(0.4, {"value": 0.5}, "epa")
+    assert {k for k, d in TrainConfig.SELECT_DIRECTION.items() if d < 0} == {
+        "ade",
+        "cr",
+        "box_collision_rate",
+        "latency_ms",
+        "bits_per_frame",
+    }
+    with pytest.raises(ValueError, match="select_metric"):
+        load_config("demo", ["train.select_metric=cr_gt"])
+
+
+def _cli(argv: list[str], capsys) -> tuple[int, list[str]]:
+    from riskmm.cli import eval as eval_cli
+
+    args = build_parser().parse_args(argv)
+    handler = eval_cli.run_cli if argv[0] == "eval" else run_cli
+    code = handler(args, model_factory=standin_factory)
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
+def test_eval_every_without_a_validate_split_is_one_line_exit_2(data, tmp_path, capsys):
+    argv = ["train", "--data", str(data), "--out", str(tmp_path / "run"), "--no-progress"]
+    code, err = _cli([*argv, *STEPS, "--set", "train.eval_every=2"], capsys)
+    assert code == 2 and len(err) == 1, err
+    assert "validate" in err[0] and "eval_every" in err[0]
+
+
+# ---- --init
+
+
+def test_init_starts_a_fresh_run_from_the_checkpoints_weights(
+    data, uninterrupted, tmp_path, capsys
+):
+    stage1 = uninterrupted / "checkpoints" / "stage1.pt"
+    run = tmp_path / "run"
+    argv = ["train", "--data", str(data), "--out", str(run), "--no-progress", *STEPS]
+    argv += [
+        "--init",
+        str(stage1),
         "--set",
-        "train.steps_stage1=3",
+        "train.steps_stage1=0",
         "--set",
-        "train.steps_stage2=3",
+        "train.steps_stage2=2",
     ]
-    # (gloo itself goes on loopback by riskmm.train's one-host rule: GLOO_SOCKET_IFNAME unset here)
-    env = {k: v for k, v in ENV.items() if k != "GLOO_SOCKET_IFNAME"}
-    p = subprocess.run(cmd, env=env, timeout=300, capture_output=True, text=True)
-    tail = f"{p.stdout[-2000:]}\n{p.stderr[-6000:]}"
-    assert p.returncode == 0, f"torchrun exit {p.returncode}:\n{tail}"
-    p0, p1 = (torch.load(f"{prefix}{r}.pt") for r in (0, 1))
-    assert all(torch.equal(p0[k], p1[k]) for k in p0)
-    cfg = load_config("demo")
-    torch.manual_seed(cfg.train.seed)  # the initial parameters, as train() makes them
-    start = standin_factory(cfg)
-    assert set(start.state_dict()) == set(p0)
-    assert not all(torch.equal(p0[k], v) for k, v in start.state_dict().items())
+    code, err = _cli(argv, capsys)
+    assert code == 0, err
     log = _log(run)
-    assert [r["step"] for r in log] == list(range(1, 7))
-    assert all(math.isfinite(r["loss"]) for r in log)
+    assert [(r["step"], r["stage"]) for r in log] == [(1, 2), (2, 2)]
+    assert log[0]["lr"] == pytest.approx(2e-3)  # a fresh schedule
+    ck, ref = load_checkpoint(run / "checkpoints" / "last.pt"), load_checkpoint(stage1)
+    # Stage 2 freezes the perception (demo config): it is stage1.pt's, tensor for tensor.
+    perception = [k for k in ref["model"] if k.startswith(("encoder.", "occ."))]
+    assert perception and all(torch.equal(ck["model"][k], ref["model"][k]) for k in perception)
+    assert not torch.equal(ck["model"]["planner.weight"], ref["model"]["planner.weight"])
+    assert {int(s["step"]) for s in ck["optimizer"]["state"].values()} == {2}  # fresh optimiser
+    assert ck["step"] == 2
+
+
+@pytest.mark.parametrize("case", ["missing", "foreign", "unfitting", "with_resume"])
+def test_init_with_a_bad_checkpoint_is_one_line_exit_2(data, uninterrupted, tmp_path, case, capsys):
+    ckpt = tmp_path / "init.pt"
+    if case == "foreign":
+        torch.save({"weights": torch.zeros(3)}, ckpt)
+    elif case in ("unfitting", "with_resume"):
+        raw = torch.load(uninterrupted / "checkpoints" / "stage1.pt", weights_only=True)
+        raw["model"]["planner.weight"] = torch.zeros(5, 4)
+        torch.save(raw, ckpt)
+    argv = ["train", "--data", str(data), "--out", str(tmp_path / "run"), "--no-progress"]
+    argv += [*STEPS, "--init", str(ckpt), *(["--resume"] if case == "with_resume" else [])]
+    code, err = _cli(argv, capsys)
+    assert code == 2 and len(err) == 1, err
+    expected = {
+        "missing": "no such checkpoint",
+        "foreign": "not a riskmm checkpoint",
+        "unfitting": "do not fit",
+        "with_resume": "--resume",
+    }[case]
+    assert expected in err[0] and (case == "with_resume" or str(ckpt) in err[0]), err
+
+
+# ---- checkpoints that cannot be resumed / evaluated, and one written on a GPU machine
+
+
+def _edited_run(uninterrupted, tmp_path, edit) -> Path:
+    """A RUN whose last.pt is the uninterrupted run's stage1.pt (step 7) changed by ``edit``."""
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    raw = torch.load(uninterrupted / "checkpoints" / "stage1.pt", weights_only=True)
+    edit(raw)
+    torch.save(raw, run / "checkpoints" / "last.pt")
+    lines = (uninterrupted / "log.jsonl").read_text().splitlines(keepends=True)
+    (run / "log.jsonl").write_text("".join(lines[:7]))
+    return run
+
+
+def _set_version(raw):
+    raw["version"] = 99
+
+
+def _reshape_weight(raw):
+    raw["model"]["encoder.0.weight"] = torch.zeros(3, 7)
+
+
+def _drop_weight(raw):
+    del raw["model"]["occ.bias"]
+
+
+def _two_processes(raw):
+    raw["data_order"]["world"] = 2
+
+
+@pytest.mark.parametrize(
+    "edit, expected, commands",
+    [
+        (_set_version, "checkpoint version 99", ("train", "eval")),
+        (_reshape_weight, "do not fit", ("train", "eval")),
+        (_drop_weight, "do not fit", ("train", "eval")),
+        (_two_processes, "written by 2 process(es), resumed with 1", ("train",)),
+    ],
+    ids=["version", "shape", "missing_tensor", "world_size"],
+)
+def test_a_checkpoint_that_does_not_fit_is_one_line_exit_2(
+    data, uninterrupted, tmp_path, capsys, edit, expected, commands
+):
+    run = _edited_run(uninterrupted, tmp_path, edit)
+    last = run / "checkpoints" / "last.pt"
+    for command in commands:
+        if command == "train":
+            argv = ["train", "--data", str(data), "--out", str(run), "--resume", "--no-progress"]
+        else:
+            argv = ["eval", "--checkpoint", str(last), "--data", str(data), "--no-progress"]
+            argv += ["--out", str(tmp_path / "eval.json")]
+        code, err = _cli(argv, capsys)
+        assert code == 2 and len(err) == 1, (command, err)
+        assert err[0].startswith(f"riskmm {command}: error: {last}") and expected in err[0], err
+
+
+def test_a_checkpoint_written_on_a_gpu_machine_resumes_on_the_cpu(
+    data, uninterrupted, tmp_path, capsys
+):
+    def from_gpu(raw):
+        # As torch.cuda.get_rng_state_all() writes it: one CPU ByteTensor per device.
+        raw["rng"]["cuda"] = [torch.get_rng_state().clone(), torch.get_rng_state().clone()]
+
+    run = _edited_run(uninterrupted, tmp_path, from_gpu)
+    ck = load_checkpoint(run / "checkpoints" / "last.pt", map_location="cpu")
+    assert len(ck["rng"]["cuda"]) == 2
+    argv = ["train", "--data", str(data), "--out", str(run), "--resume", "--no-progress"]
+    code, err = _cli(argv, capsys)
+    assert code == 0, err
+    full, resumed = _log(uninterrupted), _log(run)
+    assert [r["step"] for r in resumed] == list(range(1, 15))
+    assert [r["loss"] for r in resumed] == pytest.approx([r["loss"] for r in full], rel=1e-6)
 
 
 # ---- the real model (riskmm.models.RiskMM, demo config) on the tiny set
@@ -245,8 +485,7 @@ REAL = [
 
 
 def test_real_model_sigterm_then_resume_equals_the_uninterrupted_run(data, tmp_path):
-    import threading
-
+    from riskmm.models import build_model
     from riskmm.train import Interrupted, train
 
     cfg = load_config("demo", REAL)
@@ -255,18 +494,25 @@ def test_real_model_sigterm_then_resume_equals_the_uninterrupted_run(data, tmp_p
 
     run = tmp_path / "run"
 
-    def stop_after_two_steps():
-        while not ((run / "log.jsonl").exists() and len(_log(run)) >= 2):
-            time.sleep(0.02)
-        os.kill(os.getpid(), signal.SIGTERM)
+    def signalling_model(c):
+        # SIGTERM to this process inside the 2nd training forward (no watcher thread, no window
+        # a late poll could miss): the loop sees it at step 3 and stops after that step.
+        model = build_model(c)
+        calls = []
 
-    watcher = threading.Thread(target=stop_after_two_steps, daemon=True)
-    watcher.start()
+        def hook(module, args, kwargs):
+            if module.training:
+                calls.append(1)
+                if len(calls) == 2:
+                    os.kill(os.getpid(), signal.SIGTERM)
+
+        model.register_forward_pre_hook(hook, with_kwargs=True)
+        return model
+
     with pytest.raises(Interrupted):
-        train(cfg, run, data_dir=data, progress=False)
-    watcher.join(timeout=10)
+        train(cfg, run, data_dir=data, progress=False, model_factory=signalling_model)
     stopped = load_checkpoint(run / "checkpoints" / "last.pt")["step"]
-    assert 2 <= stopped < 4
+    assert stopped == 3
     train(cfg, run, data_dir=data, resume=True, progress=False)
     assert _log(run) == _log(full)
     assert {r["stage"] for r in _log(full)} == {1, 2} and "loss_plan" in _log(full)[-1]

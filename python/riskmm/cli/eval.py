@@ -81,6 +81,7 @@ def _run(args, model_factory) -> int:
         overrides=list(args.set),
     )
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "eval.json")
+    result.pop("bootstrap", None)  # the resampled values (numpy), for paired comparisons
     with open(out, "w") as f:
         json.dump(json_safe(result), f, indent=2)
     print(markdown_table(result_rows("model", result)))

@@ -130,6 +130,13 @@ from riskmm.engine.distributed import (
     share_failure,
     to_device,
 )
+from riskmm.engine.precision import (
+    GradScalerLike,
+    autocast_context,
+    check_precision,
+    enable_tf32,
+    restore_tf32,
+)
 from riskmm.engine.runlog import RunLog, mpc_failure_count
 from riskmm.engine.source import SampleSource, epoch_batches, load_split
 from riskmm.errors import CheckpointError, Interrupted, NonFiniteError, NonFiniteLoss
@@ -208,6 +215,7 @@ class TrainState:
     frozen: bool = False  # perception frozen (stage 2 with train.freeze_perception)
     cache: FeatureCache | None = None  # F_p per sample under the frozen perception
     best: dict | None = None  # best.pt's {"metric", "value", "step"} (train.eval_every)
+    scaler: GradScalerLike | None = None  # loss scaling (train.precision=fp16), else a no-op
 
     @property
     def stage(self) -> int:
@@ -238,6 +246,7 @@ class TrainState:
                 "world": world,
             },
             "rng": rng_state(),
+            "scaler": self.scaler.state_dict() if exists(self.scaler) else {},
             "step": self.step,
             "stage_index": self.stage_idx,
             "stage_step": self.stage_step,
@@ -259,12 +268,14 @@ def train_step(
     model, optimizer, params, tc = state.model, state.optimizer, state.params, cfg.train
     at = f"step {state.step + 1} (stage {stage})"
     failure = None
+    scaler = state.scaler if exists(state.scaler) else GradScalerLike("fp32", dist.device)
     try:
-        if exists(state.cache) and stage == 2:
-            outputs = model(batch, stage=stage, features=state.cache.features(model, batch))
-        else:
-            outputs = model(batch, stage=stage)
-        losses = model.loss(outputs, batch)
+        with autocast_context(tc.precision, dist.device):  # forward + loss (fp32: no context)
+            if exists(state.cache) and stage == 2:
+                outputs = model(batch, stage=stage, features=state.cache.features(model, batch))
+            else:
+                outputs = model(batch, stage=stage)
+            losses = model.loss(outputs, batch)
     except Exception as e:
         failure = _stop_for(e, at)
     # Meeting point: an exception on any process stops every process here (the others would
@@ -284,11 +295,12 @@ def train_step(
 
     optimizer.zero_grad(set_to_none=True)
     try:
-        losses["total"].backward()
+        scaler.scale(losses["total"]).backward()
     except Exception as e:
         failure = _stop_for(e, at)
     if average_gradients(params, dist, failed=exists(failure)):  # a failure flag rides on it
         raise_agreed(dist, failure)
+    scaler.unscale_(optimizer)  # before the clip and the norm (averaging is linear: same flags)
     grads = [p.grad for p in params if exists(p.grad)]
     if exists(tc.grad_clip):
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
@@ -300,15 +312,18 @@ def train_step(
             if grads
             else 0.0
         )
-    if not math.isfinite(grad_norm):
+    if not math.isfinite(grad_norm) and not scaler.enabled:  # an fp16 overflow is skipped
         raise mark_agreed(
             NonFiniteLoss(f"non-finite gradient norm at {at}, loss {terms['total']:.4g}")
         )
-    optimizer.step()
+    scaler.step(optimizer)  # = optimizer.step(), or skipped after an fp16 overflow
+    scaler.update()
 
     record = {"stage": stage, "loss": terms["total"]}
     record.update({f"loss_{k}": v for k, v in terms.items() if k != "total"})
-    record["grad_norm"] = grad_norm
+    record["grad_norm"] = grad_norm if math.isfinite(grad_norm) else None
+    if scaler.enabled:
+        record["loss_scale"] = scaler.get_scale()
     if exists(mpc_failures):
         record["mpc_failures"] = report[len(names)].item()
     record["_terms"] = terms
@@ -496,6 +511,7 @@ def train(
     was_warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
     if dist.device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
+    tf32 = enable_tf32(cfg.train.precision, dist.device)
     try:
         return _train(
             cfg,
@@ -517,6 +533,7 @@ def train(
         raise
     finally:
         torch.use_deterministic_algorithms(was_deterministic, warn_only=was_warn_only)
+        restore_tf32(tf32)
 
 
 def _train(
@@ -540,6 +557,7 @@ def _train(
     :mod:`riskmm.engine.distributed`)."""
     ckpt_dir = run_dir / "checkpoints"
     tc = cfg.train
+    check_precision(tc.precision, dist.device)  # fp16 on the CPU: ValueError naming the key
     if resume and exists(init_checkpoint):
         raise ValueError("--init starts a fresh run from a checkpoint's weights: not with --resume")
 
@@ -585,8 +603,15 @@ def _train(
     def make_optimizer():
         return torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
 
-    state = TrainState(model=model, optimizer=make_optimizer(), plan=plan, params=params)
+    state = TrainState(
+        model=model,
+        optimizer=make_optimizer(),
+        plan=plan,
+        params=params,
+        scaler=GradScalerLike(tc.precision, dist.device),
+    )
     if exists(ckpt):
+        state.scaler.load_state_dict(ckpt.get("scaler") or {})
         state.step, state.stage_idx = ckpt["step"], ckpt["stage_index"]
         state.stage_step = ckpt["stage_step"]
         state.epoch, state.cursor = ckpt["data_order"]["epoch"], ckpt["data_order"]["batch"]

@@ -24,9 +24,10 @@ Where numerics need float32 under autocast, the model computes in float32 island
 (:mod:`riskmm.models.islands`: the point projection and warp, risk map, cost map and MPC, box and
 trajectory decoding, every loss).
 
-Measured on the CPU (``tests/test_precision.py``: demo model at 8 channels on a toy batch, four
-AdamW steps per stage from one initialisation): bf16 losses stay within a few per cent of fp32
-ones (the test's tolerance and the figures are in its docstring).
+Measured on the CPU (``tests/test_precision.py``: demo model at 8 channels on a toy batch, three
+AdamW steps per stage at lr 2e-4 from one initialisation): every bf16 loss term within 2.1 % of
+fp32, the total within 0.12 % (the test's tolerances and the figures are in its docstring). CPU
+bf16 is no speed-up without AMX / AVX512-BF16: that step ran ~5x slower than fp32 here.
 """
 
 from __future__ import annotations

@@ -1,0 +1,186 @@
+"""Two CPU processes (gloo): the result equals one process trained on the union of their batches,
+and an exception on one process stops both (DESIGN §7; riskmm.engine.distributed).
+
+The stand-in model of tests/_standin.py runs with ``RISKMM_STANDIN_EXACT=1``: float64 (a float32
+sum over the 1e5 occupancy cells alone rounds differently between one batch of 4 and two of 2 by
+~1e-4), no dropout, losses that are means of per-sample means (so the mean of two processes'
+losses over b samples each is the loss over the 2b samples), and initial parameters shifted by the
+rank (so replicas that missed the start-up broadcast differ).
+
+On one host gloo also notices a peer that exited ("Connection closed by peer"), so the failure
+test asserts how rank 0 ended: with the agreed error naming rank 1, which it raises at the next
+meeting point whether or not the failed process is still alive (with nccl, or a failed process
+that lingers, nothing else would stop it before the collective timeout)."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import riskmm
+from _standin import standin_factory
+from _tiny_data import tiny_synth
+from riskmm.config import load_config
+from riskmm.engine.loop import train
+from riskmm.engine.source import epoch_batches
+
+HERE = Path(__file__).parent
+SCRIPT = str(HERE / "_riskmm_standin_cli.py")
+RISKMM_ROOT = str(Path(riskmm.__file__).resolve().parent.parent)
+# (gloo goes on loopback by riskmm's one-host rule: GLOO_SOCKET_IFNAME is left unset here)
+ENV = {
+    **{k: v for k, v in os.environ.items() if k != "GLOO_SOCKET_IFNAME"},
+    "OMP_NUM_THREADS": "1",
+    "PYTHONPATH": os.pathsep.join([RISKMM_ROOT, os.environ.get("PYTHONPATH", "")]),
+}
+TORCHRUN = [
+    sys.executable,
+    "-m",
+    "torch.distributed.run",
+    "--standalone",
+    # One host: every connection on loopback, so the job never depends on the machine's host
+    # name resolving (it does not in every sandbox; c10d then retries the store for minutes).
+    "--local-addr=127.0.0.1",
+    "--nproc_per_node=2",
+]
+STEPS = [
+    "train.steps_stage1=3",
+    "train.steps_stage2=3",
+    "train.checkpoint_every=4",
+    "train.num_threads=1",
+]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_synth(tmp_path_factory)
+
+
+def _log(run: Path) -> list[dict]:
+    lines = (run / "log.jsonl").read_text().split("\n")[:-1]
+    return [r for r in map(json.loads, filter(str.strip, lines)) if "loss" in r]
+
+
+def _sets(batches):
+    return [sorted(b) for b in batches]
+
+
+def test_two_processes_equal_one_process_on_the_union_of_their_batches(data, tmp_path, monkeypatch):
+    cfg_two = load_config("demo", [*STEPS, "train.batch_size=2"])
+    cfg_one = load_config("demo", [*STEPS, "train.batch_size=4"])
+    n = len(riskmm.engine.load_split(data, "train", cfg_one))
+    # The premise: step j of one process with batch 2b sees exactly the samples that the two
+    # processes see together at their step j with batch b (epoch_batches interleaves the ranks).
+    for epoch in range(3):
+        one = epoch_batches(n, 4, cfg_one.train.seed, epoch)
+        r0, r1 = (epoch_batches(n, 2, cfg_two.train.seed, epoch, r, 2) for r in (0, 1))
+        assert len(one) == len(r0) == len(r1)
+        assert _sets(one) == _sets([a + b for a, b in zip(r0, r1, strict=True)])
+        assert all(len(a) == len(b) for a, b in zip(r0, r1, strict=True))  # equal weights
+
+    run2, prefix = tmp_path / "two", str(tmp_path / "params_rank")
+    cmd = [*TORCHRUN, SCRIPT, "--save-params", prefix, "train", "--data", str(data)]
+    cmd += ["--out", str(run2), "--set", *STEPS, "train.batch_size=2"]
+    env = {**ENV, "RISKMM_STANDIN_EXACT": "1"}
+    p = subprocess.run(cmd, env=env, timeout=300, capture_output=True, text=True)
+    assert p.returncode == 0, (
+        f"torchrun exit {p.returncode}:\n{p.stdout[-2000:]}\n{p.stderr[-6000:]}"
+    )
+    p0, p1 = (torch.load(f"{prefix}{r}.pt") for r in (0, 1))
+
+    monkeypatch.setenv("RISKMM_STANDIN_EXACT", "1")
+    monkeypatch.delenv("RANK", raising=False)
+    run1 = tmp_path / "one"
+    one = train(cfg_one, run1, data_dir=data, model_factory=standin_factory, progress=False)
+    single = one.model.state_dict()
+
+    # Rank 1's own initialisation differs from rank 0's: only the broadcast makes them one.
+    monkeypatch.setenv("RANK", "1")
+    torch.manual_seed(cfg_one.train.seed)
+    shifted = standin_factory(cfg_one).state_dict()
+    monkeypatch.setenv("RANK", "0")
+    torch.manual_seed(cfg_one.train.seed)
+    start = standin_factory(cfg_one).state_dict()
+    assert not any(torch.equal(start[k], shifted[k]) for k in start)
+
+    assert set(p0) == set(p1) == set(single)
+    assert all(torch.equal(p0[k], p1[k]) for k in p0), "the replicas differ"
+    for k in single:
+        assert torch.allclose(p0[k], single[k], rtol=0, atol=1e-6), k
+    assert not all(torch.equal(p0[k], start[k]) for k in start)  # it did train
+
+    # Losses and the norm of the averaged gradient, step by step: a sum of the gradients instead
+    # of their mean doubles grad_norm, which Adam's scale invariance would hide in the parameters.
+    two_log, one_log = _log(run2), _log(run1)
+    assert [r["step"] for r in two_log] == [r["step"] for r in one_log] == list(range(1, 7))
+    for a, b in zip(two_log, one_log, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            if k.startswith("loss"):
+                assert a[k] == pytest.approx(b[k], rel=1e-6, abs=1e-9), (a["step"], k)
+        assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-6), a["step"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize(
+    "launcher, where", [("torchrun", "forward"), ("separate", "backward")], ids=str
+)
+def test_an_exception_on_one_process_stops_every_process(data, tmp_path, launcher, where):
+    """Rank 1 raises in its 3rd training forward (or that step's backward); both processes must
+    end on their own, non-zero, within a minute: rank 1 with its error, rank 0 with the agreed
+    one naming rank 1 (not by a collective timeout, nor only because torchrun's agent stops the
+    group: "separate" starts the two processes without an agent, as on two hosts)."""
+    ends = str(tmp_path / "end_rank")
+    args = [SCRIPT, "--exit-file", ends, "train", "--data", str(data), "--out", str(tmp_path)]
+    args += ["--no-progress", "--set", *STEPS, "train.batch_size=2"]
+    spec = "1:3" + (":backward" if where == "backward" else "")
+    env = {**ENV, "RISKMM_STANDIN_FAIL": spec}
+    t0 = time.time()
+    if launcher == "torchrun":
+        # A slower agent monitor leaves each process the time to record how it ended itself.
+        cmd = [*TORCHRUN, "--monitor-interval=2", *args]
+        procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)]
+    else:
+        port = _free_port()
+        procs = []
+        for rank in (0, 1):
+            place = {"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2"}
+            place.update(LOCAL_WORLD_SIZE="2", MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, *args],
+                    env={**env, **place},
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                )
+            )
+    outputs = []
+    try:
+        for p in procs:
+            out, _ = p.communicate(timeout=max(1.0, 90 - (time.time() - t0)))
+            outputs.append(out.decode(errors="replace"))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    elapsed = time.time() - t0
+    tail = "\n".join(o[-3000:] for o in outputs)
+    assert all(p.returncode != 0 for p in procs), tail
+    assert elapsed < 60, f"{elapsed:.0f} s"
+    end = {r: Path(f"{ends}{r}").read_text().strip() for r in (0, 1)}
+    injected = "stand-in: injected failure on rank 1 at training forward 3"
+    assert end[1].startswith(f"raised RuntimeError: {injected}"), end
+    assert end[0].startswith("raised PeerFailure: process 1 of 2 failed: RuntimeError: "), end
+    assert injected in end[0]
