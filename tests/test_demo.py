@@ -19,7 +19,6 @@ ROWS = (
     "cnn_residual",
     "constant_velocity",
     "gt_trajectory",
-    "riskmm_uniform_map",
 )
 MODEL_ROWS = ("riskmm", "ego_only", "riskmm_star", "cnn_planner", "cnn_residual")
 
@@ -38,6 +37,7 @@ def _check_report(out):
     assert {"ade", "cr"} <= set(rep["ci95"]["constant_velocity"])
     assert "cr" in rep["rows"]["gt_trajectory"]
     assert set(rep["ordering"]) == {c.name for c in CLAIMS}
+    assert {"ade", "ade_learned_map", "ci95"} <= set(rep["ablation"]["uniform_risk_map"])
     for v in rep["ordering"].values():
         assert set(v) == {"held", "diff", "ci95"} and isinstance(v["held"], bool)
     md = (out / "report.md").read_text()
@@ -65,6 +65,9 @@ def test_quick_demo_with_the_real_model(tmp_path):
     rep = _check_report(tmp_path)
     assert rep["settings"]["quick"] is True
     assert rep["settings"]["bootstrap_resamples"] == 50
+    # one test scene: every resample is the same split, so no claim can be held
+    assert rep["settings"]["test_scenes"] == 1
+    assert not any(v["held"] for v in rep["ordering"].values())
 
 
 # ---------------------------------------------------------------------------------------------

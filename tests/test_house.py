@@ -162,3 +162,30 @@ def test_the_worker_loader_gives_the_in_memory_batches_in_every_pass(tmp_path_fa
                 if torch.is_tensor(v):
                     assert torch.equal(g[k], v), k
     assert workers._loader is not None and workers._loader.persistent_workers
+
+
+@pytest.mark.parametrize("args", [["eval", "--device", "tpu"], ["eval", "--device", "cuda:7"]])
+def test_a_bad_device_is_one_line_with_exit_code_2(args, tmp_path):
+    r = _cli(*args, "--checkpoint", str(tmp_path / "x.pt"), "--data", str(tmp_path))
+    if args[-1].startswith("cuda") and torch.cuda.device_count() > 7:
+        pytest.skip("this machine has that GPU")
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("riskmm eval: error: --device: "), r.stderr
+
+
+def test_a_pre_lever_cnn_checkpoint_keeps_its_residual_planner():
+    from riskmm.engine.checkpoint import migrate_config
+
+    old = {"model": {"planner": "cnn", "channels": 8}}
+    assert migrate_config(old)["model"]["planner"] == "cnn_residual"
+    new = {"model": {"planner": "cnn", "route_command": False}}
+    assert migrate_config(new)["model"]["planner"] == "cnn"
+
+
+def test_freezing_a_perception_that_never_trained_is_refused(tmp_path):
+    from riskmm.engine import train
+
+    cfg = load_config("demo", ["train.steps_stage1=0", "train.steps_stage2=1"])
+    with pytest.raises(ValueError, match="freeze_perception: needs a trained perception"):
+        train(cfg, tmp_path / "run", data=object(), progress=False)

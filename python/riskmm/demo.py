@@ -256,7 +256,7 @@ def run_demo(
         if run.exists():
             shutil.rmtree(run)
         say(f"training {name} (seed {seed_}: {cfg.train.steps_stage1} + {cfg.train.steps_stage2})")
-        shared = not (name == "ego_only")
+        shared = name != "ego_only" and cfg.train.freeze_perception
         res = train(
             cfg,
             run,
@@ -277,7 +277,8 @@ def run_demo(
             ck = torch.load(out / "runs" / name / "checkpoints" / "stage1.pt", weights_only=True)
             stage1 = ck["model"]
         t = time.perf_counter()
-        shared = name in ("riskmm_star", "cnn_planner", "cnn_residual")
+        frozen = cfg.train.freeze_perception
+        shared = frozen and name in ("riskmm_star", "cnn_planner", "cnn_residual")
         r = evaluate(
             res.model,
             test_src,
@@ -305,7 +306,7 @@ def run_demo(
                     cfg_s,
                     device=dist.device,
                     n_boot=0,
-                    perception=test_perception,
+                    perception=test_perception if cfg_s.train.freeze_perception else None,
                 )
                 seeds[name][str(extra_seed)] = _seed_row(r_s["metrics"])
                 timing[f"seeds_{name}"] = timing.get(f"seeds_{name}", 0.0) + (
@@ -328,14 +329,16 @@ def run_demo(
         device=dist.device,
         n_boot=s.n_boot,
         risk_override="uniform",
-        perception=test_perception,
+        perception=test_perception if base.train.freeze_perception else None,
     )
     timing["eval_uniform_map"] = time.perf_counter() - t
-    rows["riskmm_uniform_map"] = {k: uni["metrics"][k] for k in ("ade", "cr", "risk_lift")}
+    uniform_row = {k: uni["metrics"][k] for k in ("ade", "cr", "risk_lift")}
     boots["riskmm_uniform_map"] = uni["bootstrap"]["metrics"]
     ablation = {
         "uniform_risk_map": {
             "ade": uni["metrics"]["ade"],
+            "cr": uni["metrics"]["cr"],
+            "risk_lift": uni["metrics"].get("risk_lift"),
             "ade_learned_map": rows["riskmm"]["ade"],
             "ci95": uni["ci95"]["ade"],
         }
@@ -379,7 +382,9 @@ def run_demo(
     figs["robustness"] = "figures/robustness.png"
     timing["total"] = time.perf_counter() - t_all
 
-    ordering = expected_orderings(rows, boots)
+    ordering = expected_orderings(
+        {**rows, "riskmm_uniform_map": uniform_row}, boots, n_scenes=ref["meta"]["scenes"]
+    )
     report = {
         "rows": rows,
         "ci95": ci,

@@ -11,11 +11,13 @@ from riskmm.config import load_config
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "demo",
-        help="synthesise scenes, train riskmm and two baselines, evaluate, write a report",
-        description="Synthesises a V2X set (cached under DIR/data), trains riskmm, ego_only and "
-        "cnn_planner, evaluates them with the constant-velocity and GT-trajectory references on "
-        "the test split and writes DIR/report.md, DIR/report.json and DIR/figures/. About 20 "
-        "minutes on 2 CPU cores; --quick about 3.",
+        help="synthesise scenes, train riskmm and its baselines, evaluate, write a report",
+        description="Synthesises a V2X set (cached under DIR/data), trains riskmm, ego_only, "
+        "riskmm_star, cnn_planner and cnn_residual, evaluates them with 95 %% bootstrap "
+        "intervals, the constant-velocity and GT-trajectory references and the uniform-map "
+        "ablation on the test split, decides the expected orderings by paired bootstrap and "
+        "writes DIR/report.md, DIR/report.json and DIR/figures/. About 20 minutes on 2 CPU "
+        "cores; --quick about 1.",
     )
     p.add_argument("--out", default="runs/demo", metavar="DIR")
     p.add_argument("--quick", action="store_true", help="a small CI-sized run")
@@ -26,7 +28,7 @@ def add_parser(sub) -> None:
         nargs="+",
         default=[],
         metavar="KEY=VALUE",
-        help="config override for all three models (repeatable)",
+        help="config override for every model (repeatable; several pairs after one --set)",
     )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run_cli)

@@ -54,15 +54,15 @@ def run_cli(args, model_factory: Callable[[Config], nn.Module] | None = None) ->
 
 
 def _run(args, model_factory) -> int:
-    import torch
 
     from riskmm.data import V2XSampleDataset
     from riskmm.engine import SampleSource, evaluate, model_from_checkpoint, sweep
+    from riskmm.engine.distributed import parse_device
     from riskmm.models import build_model
     from riskmm.report.figures import plot_sweep
     from riskmm.report.tables import json_safe, markdown_table, result_rows
 
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = parse_device(args.device)
     model, cfg, ckpt = model_from_checkpoint(
         args.checkpoint, args.set, device=device, model_factory=model_factory or build_model
     )

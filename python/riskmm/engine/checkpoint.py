@@ -125,7 +125,7 @@ def model_from_checkpoint(
     applied (e.g. ``data.pos_noise_std=0.4``), its weights loaded. A state dict that does not fit
     the model is a :class:`CheckpointError` too."""
     ckpt = load_checkpoint(path, map_location=device)
-    cfg = config_with_overrides(ckpt["config"], overrides)
+    cfg = config_with_overrides(migrate_config(ckpt["config"]), overrides)
     model = model_factory(cfg).to(device)
     load_weights(model, ckpt["model"], path, "the model of its config")
     model.eval()
@@ -165,6 +165,17 @@ def load_weights(
         raise CheckpointError(f"{name}: weights do not fit {what}: {'; '.join(problems)}")
 
 
+def migrate_config(raw: dict) -> dict:
+    """A checkpoint's config dict brought to this riskmm's meaning of its keys. Before the
+    planner levers (no ``model.route_command`` key), ``model.planner = cnn`` was the CNN that
+    corrects the constant-velocity rollout, today's ``cnn_residual``: such a checkpoint keeps
+    planning what it was trained to plan."""
+    model = raw.get("model") if isinstance(raw, dict) else None
+    if isinstance(model, dict) and "route_command" not in model and model.get("planner") == "cnn":
+        raw = {**raw, "model": {**model, "planner": "cnn_residual"}}
+    return raw
+
+
 def config_with_overrides(raw: dict, overrides: Sequence[str]) -> Config:
     """A :class:`Config` from a saved config dict with ``section.key=value`` overrides
     (:func:`riskmm.config.apply_overrides`)."""
@@ -174,7 +185,7 @@ def config_with_overrides(raw: dict, overrides: Sequence[str]) -> Config:
 def resume_config(run_dir: str | os.PathLike, overrides: Sequence[str] = ()) -> Config:
     """The config of the run's ``last.pt`` with ``overrides`` applied."""
     ckpt = load_checkpoint(Path(run_dir) / "checkpoints" / "last.pt")
-    return config_with_overrides(ckpt["config"], overrides)
+    return config_with_overrides(migrate_config(ckpt["config"]), overrides)
 
 
 _rng_state, _set_rng_state = rng_state, set_rng_state  # the loop's names before the move

@@ -70,12 +70,35 @@ def _gloo_on_loopback_for_one_host(world: int) -> None:
         os.environ["GLOO_SOCKET_IFNAME"] = loop
 
 
+def parse_device(device: str | None) -> torch.device:
+    """``--device``: None (a GPU when there is one, else the CPU), ``cpu``, ``cuda`` or
+    ``cuda:N``; ValueError naming the flag for anything else or for a GPU that is not there."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"--device: expected cpu, cuda or cuda:N, got {device!r}") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device: expected cpu, cuda or cuda:N, got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device: {device} asked for, but no GPU is available here")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"--device: {device} asked for, but there are {torch.cuda.device_count()} GPU(s)"
+            )
+    return dev
+
+
 def setup_distributed(device: str | None = None) -> Dist:
     """Joins the torchrun job given by ``WORLD_SIZE`` / ``RANK`` / ``LOCAL_RANK`` (gloo on the
     CPU, nccl on GPUs), or returns a single-process :class:`Dist`."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device is not None:
+        parse_device(device)  # a clear ValueError for a bad or absent device
     want_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
     if want_cuda:
         dev = torch.device("cuda", local) if device in (None, "cuda") else torch.device(device)
@@ -229,6 +252,7 @@ _all_reduce_sum = all_reduce_sum  # the name the loop used before the move
 
 __all__ = [
     "Dist",
+    "parse_device",
     "PeerFailure",
     "agree_on_failure",
     "agreed",

@@ -1,7 +1,7 @@
 """Evaluation: every metric of DESIGN §7 on one split, and the robustness sweep (paper Fig. 5).
 
-Per test sample (one scene at a time, so ``latency_ms`` is per scene) the model runs stage 2
-under ``torch.no_grad``; ``model.detect`` gives boxes, scores and predicted futures. What goes
+Per batch of test samples (``batch_size``, default 1) the model runs stage 2 under
+``torch.no_grad``; ``model.detect`` gives boxes, scores and predicted futures. What goes
 into :class:`riskmm.metrics.MetricAccumulator`:
 
 * detection (``ap@0.3/0.5/0.7``): predicted ``boxes [K, 7]`` → (x, y, l, w, yaw) against the
@@ -20,8 +20,10 @@ into :class:`riskmm.metrics.MetricAccumulator`:
 * ``bits_per_frame``: ``outputs["bits"] [B, A]`` summed over the non-ego agents (what the ego
   receives), mean over frames; 0 when the model shares nothing (no ``bits``, or ``model.fusion =
   none``, whose fusion reads the ego alone, so the others need not send);
-* ``latency_ms``: wall time of forward + detect per scene (mean, the first scene excluded as
-  warm-up when there are more).
+* ``latency_ms``: wall time of forward + detect per sample (a batch's time over its size; mean,
+  the first batch excluded as warm-up when there are more; NaN with a shared perception);
+* risk map (``risk_lift``, ``risk_entropy``; models with a risk map only): the ego's row of
+  ``outputs["risk_map"]`` on its conflict cells (:mod:`riskmm.metrics.risk`).
 
 References, computed in the same pass with the same accumulator code: ``constant_velocity``
 (each vehicle keeps its current speed and heading, i.e. the ego drives straight on at
@@ -29,8 +31,13 @@ References, computed in the same pass with the same accumulator code: ``constant
 the GT ego future).
 
 JSON: ``{"metrics": {...}, "references": {"constant_velocity": {...}, "gt_trajectory": {...}},
-"meta": {...}}``, where ``metrics`` holds the twelve DESIGN §7 keys; a metric with no data (e.g.
-no GT box in the split) is ``null``.
+"meta": {...}, "ci95": {metric: [lo, hi]}, "references_ci95": {...}}``, where ``metrics`` holds
+the twelve DESIGN §7 keys (and ``risk_lift`` / ``risk_entropy`` for a model with a risk map); a
+metric with no data (e.g. no GT box in the split) is ``null``. Intervals: 95 % bootstrap over the
+test scenes (DESIGN §4; ``n_boot`` resamples, seeded): one accumulator per scene, resampled with
+:func:`riskmm.metrics.bootstrap.bootstrap`; ``result["bootstrap"]`` holds the resampled values
+(the same resamples for every model evaluated on the same scenes with the same seed, so two rows
+can be compared pairwise) and is not written to JSON.
 
 Sweep (``--sweep``): the paper's grid, one setting changed at a time from the clean data: position
 noise ``data.pos_noise_std`` 0.2 … 1.0 m, heading noise ``data.heading_noise_std`` 0.2 … 1.0°,
@@ -149,11 +156,13 @@ def evaluate(
     disables them). ``risk_override="uniform"`` evaluates the model with its risk map replaced by
     the uniform one (the ablation "does the plan depend on the map?").
 
-    ``perception``: a dict (filled on first use) from sample position in ``source`` to the
-    model's scenario-awareness outputs (``scene_feature`` + ``det`` + ``pred``), shared by models
-    with one frozen perception (planner variants warm-started from one ``stage1.pt``): each is
-    computed once, by the first model evaluated with the dict. ``latency_ms`` then times the
-    planning stage only, and ``meta["perception_cached"]`` says so.
+    ``perception``: a dict (filled on first use) from the samples of a batch (scenario, ego,
+    timestamp) to the model's scenario-awareness outputs (``scene_feature`` + ``det`` + ``pred``),
+    shared by models with one frozen perception (planner variants warm-started from one
+    ``stage1.pt``): each is computed once, by the first model evaluated with the dict; a model
+    whose perception weights differ from that one's is refused (ValueError). ``latency_ms`` is
+    then NaN (only the planning stage would be timed) and ``meta["perception_cached"]`` says
+    so.
 
     ``batch_size``: samples per forward (> 1 is faster; ``latency_ms`` is then the batch's time
     divided by its size; the metrics do not depend on it)."""
@@ -185,6 +194,15 @@ def _evaluate(
     from riskmm.metrics import risk as risk_metrics
 
     risk_map = getattr(model, "risk_map", None)
+    if perception is not None:
+        from riskmm.engine.loop import perception_fingerprint
+
+        fp = perception_fingerprint(model)
+        if perception.setdefault("__perception__", fp) != fp:
+            raise ValueError(
+                "perception: cached under another perception (share it only between models that "
+                "froze the same stage-1 weights)"
+            )
     acc_all = _new_accumulator(cfg)
     cv_all = _new_accumulator(cfg)
     scenes: dict[str, tuple] = {}  # scenario -> (model's, constant velocity's) accumulators
@@ -204,7 +222,7 @@ def _evaluate(
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
-        key = tuple(idx)
+        key = tuple(zip(batch["scenario"], batch["ego_id"], batch["timestamp"], strict=True))
         if perception is None:
             outputs = model(batch, stage=2)
         else:
@@ -291,7 +309,8 @@ def _evaluate(
         "box_collision_rate": m["box_cr"],
         "cr_gt": m["cr_gt"],
         "bits_per_frame": float(np.mean(bits)) if bits else float("nan"),
-        "latency_ms": float(np.mean(lat)) if lat else float("nan"),
+        # with a shared (cached) perception only the planning stage was timed: not comparable
+        "latency_ms": float(np.mean(lat)) if lat and perception is None else float("nan"),
     }
     if risk_map is not None and "risk_map" in outputs:
         metrics["risk_lift"], metrics["risk_entropy"] = m["risk_lift"], m["risk_entropy"]

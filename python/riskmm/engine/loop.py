@@ -181,21 +181,52 @@ class TrainResult:
     run_dir: Path
 
 
+def perception_fingerprint(model: nn.Module) -> tuple:
+    """A fingerprint of a model's perception weights (:meth:`RiskMM.perception_modules`):
+    caches of F_p are valid only for the perception that filled them."""
+    prefixes = tuple(f"{n}." for n in getattr(model, "PERCEPTION", ()))
+    acc = []
+    for k, v in model.state_dict().items():
+        if k.startswith(prefixes) and v.is_floating_point():
+            acc.append((k, float(v.double().sum()), float(v.double().square().sum())))
+    return tuple(acc)
+
+
 class FeatureCache:
     """F_p of each training sample under a frozen perception, computed once (``train.
-    feature_cache``). Exact: frozen modules run in eval mode, so a sample's F_p never changes;
-    keyed by the sample's dataset ``index``."""
+    feature_cache``), one sample per forward in the source's order (:meth:`fill`): a sample's
+    F_p then never depends on the batch it came in or on where a resumed run restarts, and
+    frozen modules run in eval mode, so it is exact. Keyed by the sample's dataset ``index``;
+    refuses a model whose perception differs from the one that filled it."""
 
     def __init__(self):
         self.store: dict = {}
+        self.fingerprint: tuple | None = None
+
+    def fill(self, model: nn.Module, source, device, progress: bool = False) -> None:
+        """Computes F_p of every sample of ``source`` not cached yet (batches of one)."""
+        fp = perception_fingerprint(model)
+        if self.fingerprint is None:
+            self.fingerprint = fp
+        elif fp != self.fingerprint:
+            raise ValueError(
+                "feature_cache: filled under another perception (a cache may only be shared by "
+                "runs that freeze the same stage-1 weights)"
+            )
+        from tqdm import tqdm
+
+        with torch.no_grad():
+            for i in tqdm(range(len(source)), desc="F_p cache", disable=not progress):
+                b = to_device(source.batch([i]), device)
+                k = b["index"][0]
+                if k not in self.store:
+                    self.store[k] = model.scene_feature(b)["features"][0].detach()
 
     def features(self, model: nn.Module, batch: dict) -> torch.Tensor:
         keys = list(batch["index"])
-        if any(k not in self.store for k in keys):
-            with torch.no_grad():
-                f = model.scene_feature(batch)["features"]
-            for k, row in zip(keys, f, strict=True):
-                self.store.setdefault(k, row.detach())
+        missing = [k for k in keys if k not in self.store]
+        if missing:
+            raise KeyError(f"feature_cache: sample {missing[0]} was never cached (fill first)")
         return torch.stack([self.store[k] for k in keys])
 
 
@@ -431,11 +462,13 @@ def _stop_for(error: Exception, at: str) -> Exception:
 
 
 def load_init_state(model: nn.Module, init_state: dict) -> list[str]:
-    """Loads ``init_state`` (another run's model state, e.g. a ``stage1.pt``'s ``model``) into
-    ``model``: every perception tensor (:meth:`RiskMM.perception_modules`) must be there with its
-    shape, and is loaded; any other tensor is loaded where name and shape match and otherwise
-    keeps its initialisation (a variant with another planner or cost-map input starts its own
-    planning stage). Returns the loaded names.
+    """Loads the perception of ``init_state`` (another run's model state, e.g. a ``stage1.pt``'s
+    ``model``) into ``model``: every perception tensor (:meth:`RiskMM.perception_modules`) must be
+    there with its shape, and is loaded; the planning stage (occupancy / flow heads, risk map,
+    cost map, planner) keeps the run's own seeded initialisation, so variants and seeds that share
+    one perception differ in their planners (a stage-1 checkpoint holds only the untrained
+    initialisation of those anyway). A model that names no perception (no ``PERCEPTION``) loads
+    every tensor whose name and shape match. Returns the loaded names.
 
     Raises ValueError naming the tensor when a perception tensor is missing or has another shape:
     a warm start that silently kept part of the perception random would not compare planners on
@@ -452,7 +485,11 @@ def load_init_state(model: nn.Module, init_state: dict) -> list[str]:
                 f"init_state: {k} has shape {tuple(init_state[k].shape)}, the model's is "
                 f"{tuple(own[k].shape)}"
             )
-    fit = {k: v for k, v in init_state.items() if k in own and own[k].shape == v.shape}
+    fit = {
+        k: v
+        for k, v in init_state.items()
+        if k in own and own[k].shape == v.shape and (not prefixes or k.startswith(prefixes))
+    }
     model.load_state_dict(fit, strict=False)
     return sorted(fit)
 
@@ -558,6 +595,13 @@ def _train(
     ckpt_dir = run_dir / "checkpoints"
     tc = cfg.train
     check_precision(tc.precision, dist.device)  # fp16 on the CPU: ValueError naming the key
+    if tc.freeze_perception:
+        n1 = 0 if tc.end_to_end else (tc.epochs_stage1 or tc.steps_stage1)
+        if not (n1 or resume or exists(init_state) or exists(init_checkpoint)):
+            raise ValueError(
+                "train.freeze_perception: needs a trained perception (stage-1 steps, --init, "
+                "--resume or a warm start); without one stage 2 would plan on random features"
+            )
     if resume and exists(init_checkpoint):
         raise ValueError("--init starts a fresh run from a checkpoint's weights: not with --resume")
 
@@ -701,6 +745,7 @@ def _train(
                 state.cache = None
                 if frozen and tc.feature_cache:
                     state.cache = feature_cache if exists(feature_cache) else FeatureCache()
+                    state.cache.fill(model, data, dist.device, progress and dist.main)
             record, stopping = train_step(state, batch, stage, cfg, dist, stop["signal"] != 0)
             state.step += 1
             state.stage_step += 1

@@ -56,9 +56,10 @@ def ci95(values: np.ndarray) -> list[float]:
 def paired(a: float, b: float, boot_a: np.ndarray, boot_b: np.ndarray, lower: bool) -> dict:
     """The claim "a is better than b" (lower is better with ``lower``) on one split: ``diff`` =
     a − b, its ``ci95`` from the paired resamples (``boot_a[i] − boot_b[i]``, the same scenes),
-    and ``held``: True only when the interval excludes 0 on the claimed side; False when it
-    excludes 0 on the other side or includes it, or when a value is NaN (``held`` is then
-    False and ``shown`` False: "not shown")."""
+    and ``held``: True only when the interval excludes 0 on the claimed side; False ("not
+    shown") when it excludes 0 on the other side or includes it, or when a value is NaN. The
+    demo's claims (:mod:`riskmm.report.demo_report`) apply the same rule with scales and
+    constants."""
     diff = float(a) - float(b)
     d = np.asarray(boot_a, dtype=np.float64) - np.asarray(boot_b, dtype=np.float64)
     lo, hi = ci95(d)

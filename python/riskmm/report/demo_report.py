@@ -52,8 +52,10 @@ CLAIMS = (
 )
 
 
-def decide(claim: Claim, rows: dict, boots: dict) -> dict:
-    """``{"held": bool, "diff": d, "ci95": [lo, hi]}`` for one claim (module docstring)."""
+def decide(claim: Claim, rows: dict, boots: dict, n_scenes: int | None = None) -> dict:
+    """``{"held": bool, "diff": d, "ci95": [lo, hi]}`` for one claim (module docstring). With
+    fewer than 2 test scenes (``n_scenes``) every resample is the same split and the interval is
+    a point: nothing is "held" then."""
 
     def value(row):
         v = rows.get(row, {}).get(claim.metric)
@@ -75,13 +77,14 @@ def decide(claim: Claim, rows: dict, boots: dict) -> dict:
     else:
         lo, hi = ci95(ba - claim.scale * bb - claim.const)
     finite = bool(np.isfinite([d, lo, hi]).all())
-    held = finite and (hi < 0 if claim.lower else lo > 0)
+    enough = n_scenes is None or n_scenes >= 2
+    held = finite and enough and (hi < 0 if claim.lower else lo > 0)
     return {"held": bool(held), "diff": d if np.isfinite(d) else float("nan"), "ci95": [lo, hi]}
 
 
-def expected_orderings(rows: dict, boots: dict, claims=CLAIMS) -> dict:
+def expected_orderings(rows: dict, boots: dict, claims=CLAIMS, n_scenes: int | None = None) -> dict:
     """``{claim name: decide(...)}`` for every claim."""
-    return {c.name: decide(c, rows, boots) for c in claims}
+    return {c.name: decide(c, rows, boots, n_scenes) for c in claims}
 
 
 def _num(v, digits=3) -> str:
@@ -122,7 +125,7 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
         "",
         "## Results on the held-out test split",
         "",
-        markdown_table({k: v for k, v in rows.items() if k != "riskmm_uniform_map"}, all_metrics),
+        markdown_table(rows, all_metrics),
         "",
         "Rows: `riskmm` (cooperative fusion, risk map, learned MPC), `riskmm_star` (RiskMM*: the "
         "same with the collision penalty, Table I), `ego_only` (the ego's LiDAR alone, "
@@ -131,7 +134,10 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
         "`constant_velocity` (the ego keeps its speed and heading) and `gt_trajectory` (the "
         "recorded human path; the paper quotes its CR as 0.142). The planner rows (riskmm, "
         "riskmm_star, cnn_planner, cnn_residual) share one frozen perception (riskmm's stage 1), "
-        "so their AP / EPA are the same by construction. AP and EPA: higher is better; ADE (m) "
+        "so their AP / EPA are the same by construction (and their latency, the planning stage "
+        "alone, is not reported). Every planner (MPC and CNNs alike) reads the route command, "
+        "derived from the recorded future's end point as nuScenes planners do; constant "
+        "velocity does not. AP and EPA: higher is better; ADE (m) "
         "and the collision rates: lower is better. `risk_lift`: the ego risk map's mass on the "
         "cells of the road users near its path relative to a uniform map (1 = uniform); "
         "`risk_entropy` (1 = uniform).",
@@ -174,8 +180,8 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
             "",
             "## Seeds",
             "",
-            "Stage 2 of every planner row retrained with other seeds (same frozen perception, "
-            "same data order seed for the batches of each seed), test ADE / CR per seed; the "
+            "Stage 2 retrained with other seeds (the same frozen perception; the seed sets the "
+            "planning stage's initialisation and the batch order), test ADE / CR per seed; the "
             "table above is seed " + str(st["planner_seeds"][0]) + ":",
             "",
             "| row | " + " | ".join(f"seed {s}" for s in st["planner_seeds"]) + " |",
