@@ -57,6 +57,9 @@ VARIANTS = {
         "model.risk_geometry=true",
         "model.risk_supervision=0.1",
     ],
+    # the CNN baselines on the same perception, with the same route command
+    "cnn_residual (route command)": ["model.planner=cnn_residual", "model.route_command=true"],
+    "cnn_planner, direct (route command)": ["model.planner=cnn", "model.route_command=true"],
 }
 
 
@@ -209,7 +212,7 @@ def main() -> None:
             each = f" [{', '.join(f'{v:.3f}' for v in vals)}]" if len(vals) > 1 else ""
             return f"{m:.3f}{each}"
 
-        rel = statistics.fmean(p["ade_uniform"] / p["ade"] - 1 for p in per)
+        rel = statistics.fmean(p["ade_uniform"] / p["ade"] - 1 for p in per) if per else 0.0
         lines.append(
             f"| {name} | {col('ade')} | {col('ade_uniform')} | {100 * rel:+.1f} % | "
             f"{col('risk_lift')} | {col('risk_entropy')} | {col('cv_ade')} | "

@@ -189,3 +189,13 @@ def test_freezing_a_perception_that_never_trained_is_refused(tmp_path):
     cfg = load_config("demo", ["train.steps_stage1=0", "train.steps_stage2=1"])
     with pytest.raises(ValueError, match="freeze_perception: needs a trained perception"):
         train(cfg, tmp_path / "run", data=object(), progress=False)
+
+
+def test_auto_workers_leave_a_small_machine_without_workers(monkeypatch):
+    from riskmm.engine import source
+
+    for cores, want in ((2, 0), (4, 0), (6, 4), (16, 8)):
+        monkeypatch.setattr(source.os, "sched_getaffinity", lambda _pid, n=cores: set(range(n)))
+        assert source.resolve_workers("auto") == want
+    assert source.resolve_workers(3) == 3
+    assert load_config("paper").train.num_workers == "auto"

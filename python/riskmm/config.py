@@ -351,7 +351,10 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 100  # steps
     num_threads: int | None = None  # torch threads (None: torch's default)
-    num_workers: int = 0  # DataLoader workers; 0 with samples in memory (in_memory)
+    # DataLoader workers building the batches (not used with in_memory): an int, or "auto" =
+    # cores - 2 (at most 8) where there are more than 4 cores, else 0 (on 2 cores workers measured
+    # no gain: benches/RESULTS.md "data"); see riskmm.engine.source.resolve_workers.
+    num_workers: int | str = "auto"
     in_memory: bool = False  # build every sample once and train from memory
     # Stage 2 with scenario awareness frozen (pillars ... map encoder, detection and prediction
     # heads: eval mode, no gradients), as the paper's Table II compares planners on identical
@@ -391,11 +394,12 @@ class TrainConfig:
             "steps_stage1",
             "steps_stage2",
             "warmup_steps",
-            "num_workers",
             "seed",
             "eval_every",
         ):
             _check_int(name, getattr(self, name), 0)
+        if self.num_workers != "auto":
+            _check_int("num_workers", self.num_workers, 0)
         if self.select_metric not in self.SELECT_DIRECTION:
             raise ValueError(
                 f"select_metric: one of {', '.join(self.SELECT_DIRECTION)}, got "

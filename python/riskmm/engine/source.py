@@ -102,6 +102,18 @@ class _BatchLists:
         return len(self.lists)
 
 
+def resolve_workers(num_workers: int | str) -> int:
+    """``train.num_workers``: an int as given; ``"auto"`` = ``min(8, cores − 2)`` on a machine
+    with more than 4 cores (the main process and the GPU feeder keep two), else 0."""
+    if num_workers != "auto":
+        return int(num_workers)
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return min(8, cores - 2) if cores > 4 else 0
+
+
 def load_split(
     root: str | os.PathLike,
     split: str,
@@ -123,7 +135,7 @@ def load_split(
     return SampleSource(
         dataset,
         in_memory=cfg.train.in_memory,
-        num_workers=cfg.train.num_workers,
+        num_workers=resolve_workers(cfg.train.num_workers),
         progress=progress,
         pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
     )
