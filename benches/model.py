@@ -35,16 +35,7 @@ from riskmm.config import load_config  # noqa: E402
 from riskmm.data import toy_batch  # noqa: E402
 from riskmm.models import RiskMM  # noqa: E402
 
-STAGES = (
-    "pillars",
-    "backbone",
-    "temporal_fusion",
-    "compression",
-    "fusion",
-    "map_encoder",
-    "detection_head",
-    "prediction_head",
-)
+STAGES = RiskMM.PERCEPTION  # pillars ... prediction_head, in forward order
 # The heads' backward starts with the loss's; it is reported for both heads together.
 TIMED_BACKWARD = STAGES[:6]
 COLUMNS = (*STAGES[:6], "heads", "loss", "optimizer")

@@ -46,6 +46,19 @@ def on_sigterm() -> None:
         pass
 
 
+def add_overrides(parser, example: str = "train.lr=1e-3") -> None:
+    """The ``--set KEY=VALUE …`` option every command shares: several pairs after one ``--set``
+    and repeated ``--set`` flags both work (DESIGN §7)."""
+    parser.add_argument(
+        "--set",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"config override, e.g. {example} (several after one --set, or repeat --set)",
+    )
+
+
 def say(command: str, message: str) -> None:
     """One line on stderr, only from rank 0 of a torchrun job."""
     if int(os.environ.get("RANK", "0")) == 0:
@@ -88,4 +101,4 @@ def guarded(command: str, fn: Callable[[], int], *, resume_hint: str = "") -> in
         return fail(command, first_line(e))
 
 
-__all__ = ["Terminated", "fail", "first_line", "guarded", "on_sigterm", "say"]
+__all__ = ["Terminated", "add_overrides", "fail", "first_line", "guarded", "on_sigterm", "say"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from riskmm.cli._errors import guarded
+from riskmm.cli._errors import add_overrides, guarded
 from riskmm.config import load_config
 
 
@@ -22,14 +22,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="runs/demo", metavar="DIR")
     p.add_argument("--quick", action="store_true", help="a small CI-sized run")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--set",
-        action="extend",
-        nargs="+",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override for every model (repeatable; several pairs after one --set)",
-    )
+    add_overrides(p, "model.fusion=none")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run_cli)
 

@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from torch import nn
 
-from riskmm.cli._errors import guarded
+from riskmm.cli._errors import add_overrides, guarded
 from riskmm.config import Config
 
 
@@ -24,14 +24,7 @@ def add_parser(sub) -> None:
     p.add_argument("--checkpoint", required=True, metavar="CKPT")
     p.add_argument("--data", required=True, metavar="DIR")
     p.add_argument("--split", default="test")
-    p.add_argument(
-        "--set",
-        action="extend",
-        nargs="+",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, e.g. data.pos_noise_std=0.4 (repeatable)",
-    )
+    add_overrides(p, "data.pos_noise_std=0.4")
     p.add_argument(
         "--out",
         default=None,

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 from torch import nn
 
-from riskmm.cli._errors import guarded
+from riskmm.cli._errors import add_overrides, guarded
 from riskmm.config import Config, load_config
 
 
@@ -25,14 +25,7 @@ def add_parser(sub) -> None:
     p.add_argument("--config", default="demo", help="shipped config name (demo, paper) or YAML")
     p.add_argument("--data", required=True, metavar="DIR", help="data set root")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder")
-    p.add_argument(
-        "--set",
-        action="extend",
-        nargs="+",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, e.g. train.lr=1e-3 (repeatable)",
-    )
+    add_overrides(p, "train.lr=1e-3")
     p.add_argument(
         "--resume",
         action="store_true",

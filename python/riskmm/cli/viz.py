@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 from torch import nn
 
-from riskmm.cli._errors import guarded
+from riskmm.cli._errors import add_overrides, guarded
 from riskmm.config import Config
 
 
@@ -23,7 +23,7 @@ def add_parser(sub) -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--index", type=int, nargs="+", default=[0], help="sample indices")
     p.add_argument("--out", default="figures", metavar="DIR")
-    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE")
+    add_overrides(p, "data.pos_noise_std=0.4")
     p.set_defaults(handler=run_cli)
 
 
