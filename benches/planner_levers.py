@@ -143,20 +143,19 @@ def main() -> None:
     perception = build_model(base)
     perception.load_state_dict(ckpt["model"], strict=False)
     perception.eval()
-    cache = FeatureCache()
-    with torch.no_grad():
-        for i in range(0, len(train_s), 8):
-            cache.features(perception, collate(train_s[i : i + 8]))
-        test_f = []
-        for i in range(0, len(test_s), 8):
-            test_f += list(perception.scene_feature(collate(test_s[i : i + 8]))["features"])
-    print(f"features in {time.perf_counter() - t0:.0f} s")
-
     class Source(SampleSource):
         def __init__(self, s):
             self.samples, self.dataset, self.collate, self.num_workers = s, None, collate, 0
 
     src = Source(train_s)
+    cache = FeatureCache()
+    cache.fill(perception, src, torch.device("cpu"))
+    with torch.no_grad():
+        test_f = []
+        for i in range(0, len(test_s), 8):
+            test_f += list(perception.scene_feature(collate(test_s[i : i + 8]))["features"])
+    print(f"features in {time.perf_counter() - t0:.0f} s")
+
     rows = {}
     names = args.only or list(VARIANTS)
     for name in names:
