@@ -95,7 +95,10 @@ fn check_boxes(arg: &'static str, boxes: &[f64]) -> Result<usize> {
     }
     for (i, r) in boxes.chunks_exact(BOX_DIM).enumerate() {
         if r.iter().any(|v| !v.is_finite()) {
-            return Err(Error::non_finite(arg, format!("box {i} contains NaN or inf")));
+            return Err(Error::non_finite(
+                arg,
+                format!("box {i} contains NaN or inf"),
+            ));
         }
         if r[2] < 0.0 || r[3] < 0.0 {
             return Err(Error::invalid(
