@@ -143,6 +143,7 @@ def main() -> None:
     perception = build_model(base)
     perception.load_state_dict(ckpt["model"], strict=False)
     perception.eval()
+
     class Source(SampleSource):
         def __init__(self, s):
             self.samples, self.dataset, self.collate, self.num_workers = s, None, collate, 0
