@@ -542,6 +542,9 @@ def test_real_model_divergence_in_stage_2_exits_3(data, tmp_path, capsys):
             "train.lr=1e30",
             "--set",
             "train.grad_clip=null",
+            # the whole pipeline diverges (the demo config freezes a perception stage 1 trained)
+            "--set",
+            "train.freeze_perception=false",
         ]
     )
     assert run_cli(args) == EXIT_NON_FINITE
