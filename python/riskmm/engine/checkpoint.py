@@ -165,6 +165,17 @@ def load_weights(
         raise CheckpointError(f"{name}: weights do not fit {what}: {'; '.join(problems)}")
 
 
+def perception_fingerprint(model: nn.Module) -> tuple:
+    """A fingerprint of a model's perception weights (:meth:`RiskMM.perception_modules`):
+    caches of F_p are valid only for the perception that filled them."""
+    prefixes = tuple(f"{n}." for n in getattr(model, "PERCEPTION", ()))
+    acc = []
+    for k, v in model.state_dict().items():
+        if k.startswith(prefixes) and v.is_floating_point():
+            acc.append((k, float(v.double().sum()), float(v.double().square().sum())))
+    return tuple(acc)
+
+
 def migrate_config(raw: dict) -> dict:
     """A checkpoint's config dict brought to this riskmm's meaning of its keys. Before the
     planner levers (no ``model.route_command`` key), ``model.planner = cnn`` was the CNN that
@@ -191,6 +202,7 @@ def resume_config(run_dir: str | os.PathLike, overrides: Sequence[str] = ()) -> 
 _rng_state, _set_rng_state = rng_state, set_rng_state  # the loop's names before the move
 
 __all__ = [
+    "perception_fingerprint",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "build_model",

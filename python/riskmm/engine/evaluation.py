@@ -58,6 +58,7 @@ from torch import nn
 
 from riskmm.batch import ego_rows
 from riskmm.config import Config
+from riskmm.engine.checkpoint import perception_fingerprint
 from riskmm.engine.distributed import to_device
 from riskmm.engine.runlog import mpc_failure_count
 from riskmm.engine.source import SampleSource
@@ -195,8 +196,6 @@ def _evaluate(
 
     risk_map = getattr(model, "risk_map", None)
     if perception is not None:
-        from riskmm.engine.loop import perception_fingerprint
-
         fp = perception_fingerprint(model)
         if perception.setdefault("__perception__", fp) != fp:
             raise ValueError(
@@ -261,7 +260,8 @@ def _evaluate(
 
         plan = _np(outputs["plan"]).astype(np.float64)
         steps = cfg.data.future + 1
-        for b, row in enumerate(ego_rows(batch)):
+        rows = ego_rows(batch)
+        for b, row in enumerate(rows):
             ego_v = int(torch.nonzero(batch["veh_is_ego"][b]).flatten()[0])
             if not bool(batch["veh_future_valid"][b, ego_v].all()):
                 continue
@@ -278,7 +278,6 @@ def _evaluate(
             cvs[b].add_planning(const, gt_plan, *inputs)
 
         if outputs.get("risk_map") is not None and risk_map is not None:
-            rows = ego_rows(batch)
             cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres)[rows]
             w = outputs["risk_map"][rows]
             lifts, ents = risk_metrics.lift(w, cells).cpu(), risk_metrics.entropy(w).cpu()
@@ -354,21 +353,14 @@ def _evaluate(
     return out
 
 
-# Accumulator keys resampled for the intervals, and their names in the result.
+# Accumulator keys resampled for the intervals (the METRICS that are results, not costs, in the
+# accumulator's names, and the GT trajectory's box-collision rate), and their names in the result.
+_METRIC_NAME = {"box_cr": "box_collision_rate"}
+_ACC_NAME = {v: k for k, v in _METRIC_NAME.items()}
 _BOOT_KEYS = (
-    "ap@0.3",
-    "ap@0.5",
-    "ap@0.7",
-    "epa",
-    "occupancy_auc",
-    "soft_iou",
-    "ade",
-    "cr",
-    "box_cr",
-    "cr_gt",
+    *(_ACC_NAME.get(m, m) for m in METRICS if m not in ("bits_per_frame", "latency_ms")),
     "box_cr_gt",
 )
-_METRIC_NAME = {"box_cr": "box_collision_rate"}
 
 
 # --------------------------------------------------------------------------------------------

@@ -114,6 +114,7 @@ from riskmm.engine.checkpoint import (
     build_model,
     load_checkpoint,
     load_weights,
+    perception_fingerprint,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -179,17 +180,6 @@ class TrainResult:
     config: Config
     step: int
     run_dir: Path
-
-
-def perception_fingerprint(model: nn.Module) -> tuple:
-    """A fingerprint of a model's perception weights (:meth:`RiskMM.perception_modules`):
-    caches of F_p are valid only for the perception that filled them."""
-    prefixes = tuple(f"{n}." for n in getattr(model, "PERCEPTION", ()))
-    acc = []
-    for k, v in model.state_dict().items():
-        if k.startswith(prefixes) and v.is_floating_point():
-            acc.append((k, float(v.double().sum()), float(v.double().square().sum())))
-    return tuple(acc)
 
 
 class FeatureCache:
