@@ -66,12 +66,15 @@ def test_eval_cli_writes_every_metric_and_the_references(data, checkpoint, tmp_p
             "--out",
             str(out),
             "--no-progress",
+            "--batch-size",
+            "4",
             "--set",
             "data.pos_noise_std=0.2",
         ]
     )
     assert run_cli(args, model_factory=standin_factory) == 0
     res = json.loads(out.read_text())
+    assert res["meta"]["batch_size"] == 4
     assert list(res["metrics"]) == list(METRICS)
     assert all(isinstance(res["metrics"][k], float) for k in METRICS)
     assert res["metrics"]["bits_per_frame"] >= 0 and res["metrics"]["latency_ms"] > 0
@@ -164,3 +167,27 @@ def test_bad_checkpoint_from_the_shell_has_no_traceback(data, checkpoint, tmp_pa
     assert p.returncode == 2
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert str(path) in p.stderr
+
+
+def test_eval_metrics_do_not_depend_on_the_batch_size(data):
+    """The real (untrained) model on the tiny set: batches of 1, 4 and all 6 samples give the same
+    metrics (padding of vehicles and boxes across samples changes nothing); latency aside."""
+    from riskmm.data import V2XSampleDataset
+    from riskmm.engine import SampleSource
+    from riskmm.models import build_model
+
+    cfg = load_config("demo")
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    src = SampleSource(V2XSampleDataset(data, "test", cfg.data), in_memory=True)
+    runs = {bs: evaluate(model, src, cfg, n_boot=50, batch_size=bs) for bs in (1, 4, 6)}
+    assert len(src) == 6 and runs[1]["meta"]["planning_scenarios"] > 0
+    assert all(runs[1]["metrics"][k] == runs[1]["metrics"][k] for k in ("ade", "cr", "epa"))
+    tol = dict(rel=1e-5, abs=1e-6, nan_ok=True)
+    for bs in (4, 6):
+        assert runs[bs]["meta"]["batch_size"] == bs
+        for k, v in runs[1]["metrics"].items():
+            if k != "latency_ms":
+                assert runs[bs]["metrics"][k] == pytest.approx(v, **tol), k
+        for k, (lo, hi) in runs[1]["ci95"].items():
+            assert runs[bs]["ci95"][k] == pytest.approx([lo, hi], **tol), k

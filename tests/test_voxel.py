@@ -138,6 +138,11 @@ def test_voxelize_batch_is_clouds_one_by_one(cloud_list, max_points, max_voxels)
         ).astype(np.int32)
         en = np.concatenate([p[2] for p in parts])
         assert_same((v, c, n), (ev, ec.reshape(-1, 4), en))
+        # The torch twin: one vectorised pass over all clouds, the cap per cloud.
+        twin = ops.voxel._batch_torch(
+            [torch.from_numpy(x) for x in cloud_list], VS, PR, max_points, max_voxels
+        )
+        assert_same(twin, (ev, ec.reshape(-1, 4), en))
     else:
         assert v.shape == (0, max_points, 4) and c.shape == (0, 4) and n.shape == (0,)
 
@@ -701,3 +706,20 @@ def test_forked_dataloader_worker_pool_is_its_share_of_the_cores(
     n_workers, env, expect, monkeypatch
 ):
     assert _count_threads(n_workers, env, monkeypatch) == [expect] * n_workers
+
+
+def test_batch_twins_take_one_pass_over_all_clouds(monkeypatch):
+    """The batch twins (the path of CUDA tensors) run the grid rule once for the whole batch, not
+    once per cloud (each pass costs host syncs: nonzero, unique)."""
+    calls = []
+    real = ops.voxel._first_appearance
+    monkeypatch.setattr(
+        ops.voxel, "_first_appearance", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    clouds_ = [torch.from_numpy(_sweep(500, s)) for s in range(12)]
+    c, pv = ops.voxel._dynamic_batch_torch(clouds_, VS, PR)
+    v, bc, n = ops.voxel._batch_torch(clouds_, VS, PR, 4, 50)
+    assert len(calls) == 2
+    assert torch.equal(c, ops.voxelize_dynamic_batch(clouds_, voxel_size=VS, pc_range=PR)[0])
+    got = ops.voxelize_batch(clouds_, voxel_size=VS, pc_range=PR, max_points=4, max_voxels=50)
+    assert all(torch.equal(a, b) for a, b in zip((v, bc, n), got, strict=True))

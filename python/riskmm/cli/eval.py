@@ -36,6 +36,14 @@ def add_parser(sub) -> None:
         action="store_true",
         help="also run the robustness grid; writes F.sweep.json and F.sweep.png",
     )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=8,
+        metavar="N",
+        help="samples per forward (default 8; the metrics do not depend on it, latency_ms is the "
+        "batch's time over its size: --batch-size 1 for the per-frame latency)",
+    )
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if present)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run_cli)
@@ -66,7 +74,16 @@ def _run(args, model_factory) -> int:
     source = make_source(cfg)
     if len(source) == 0:
         raise ValueError(f"{args.data}: no samples in split {args.split!r}")
-    result = evaluate(model, source, cfg, device=device, progress=not args.no_progress)
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size: must be >= 1, got {args.batch_size}")
+    result = evaluate(
+        model,
+        source,
+        cfg,
+        device=device,
+        progress=not args.no_progress,
+        batch_size=args.batch_size,
+    )
     result["meta"].update(
         checkpoint=os.fspath(args.checkpoint),
         split=args.split,
@@ -81,7 +98,12 @@ def _run(args, model_factory) -> int:
     print(f"\nwrote {out}")
     if args.sweep:
         res = sweep(
-            {"model": model}, make_source, cfg, device=device, progress=not args.no_progress
+            {"model": model},
+            make_source,
+            cfg,
+            device=device,
+            progress=not args.no_progress,
+            batch_size=args.batch_size,
         )
         stem = out[: -len(".json")] if out.endswith(".json") else out
         with open(stem + ".sweep.json", "w") as f:

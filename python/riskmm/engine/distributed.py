@@ -147,9 +147,9 @@ def average_gradients(params: Sequence[nn.Parameter], dist: Dist, failed: bool =
     flags = [exists(p.grad) and not failed for p in params] + [failed]
     has = torch.tensor(flags, dtype=dtype, device=dist.device)
     buf = all_reduce_sum(torch.cat([*flat, has]), dist)
-    if buf[-1] > 0:
+    seen = buf[-1 - len(params) :].tolist()  # the flags on the host: one sync, not one per tensor
+    if seen[-1] > 0:
         return True
-    seen = buf[-1 - len(params) : -1]
     offset = 0
     for i, p in enumerate(params):
         n = p.numel()

@@ -327,6 +327,7 @@ def _evaluate(
             "perception_cached": perception is not None,
             "mpc_failures": mpc_failures,
             "device": str(device),
+            "batch_size": batch_size,
             "bootstrap": {"resamples": n_boot, "seed": boot_seed, "unit": "test scene"},
         },
     }
@@ -377,6 +378,7 @@ def sweep(
     progress: bool = False,
     only: dict[str, Sequence[str]] | None = None,
     clean: dict[str, dict] | None = None,
+    batch_size: int = 1,
 ) -> dict:
     """Evaluates every model at the clean setting and at each grid point (one data key changed
     at a time). ``make_source(config)`` builds the samples of a setting.
@@ -385,6 +387,7 @@ def sweep(
     its clean metrics (for a model the perturbation cannot reach, e.g. ego-only under pose noise
     on the other agents), and ``"copied": [name, ...]`` in the key's entry says so. ``clean``:
     model name -> metrics already computed on the clean setting (skips that evaluation).
+    ``batch_size``: :func:`evaluate`'s.
 
     Returns ``{"clean": {name: metrics}, "<key>": {"values": [...], name: [metrics, ...],
     "copied": [...]}}``."""
@@ -394,7 +397,9 @@ def sweep(
     if missing:
         clean_src = make_source(cfg)
         for n in missing:
-            clean[n] = evaluate(models[n], clean_src, cfg, device=device, n_boot=0)["metrics"]
+            clean[n] = evaluate(
+                models[n], clean_src, cfg, device=device, n_boot=0, batch_size=batch_size
+            )["metrics"]
         del clean_src
     out: dict = {"clean": {n: clean[n] for n in models}}
     for key, values in grid.items():
@@ -418,6 +423,7 @@ def sweep(
                     progress=progress,
                     desc=f"{key}={v:g}",
                     n_boot=0,
+                    batch_size=batch_size,
                 )
                 entry[n].append(r["metrics"])
         out[key] = entry

@@ -138,7 +138,7 @@ from riskmm.engine.precision import (
     enable_tf32,
     restore_tf32,
 )
-from riskmm.engine.runlog import RunLog, mpc_failure_count
+from riskmm.engine.runlog import RunLog, mpc_failures
 from riskmm.engine.source import SampleSource, epoch_batches, load_split
 from riskmm.errors import CheckpointError, Interrupted, NonFiniteError, NonFiniteLoss
 
@@ -278,9 +278,10 @@ class TrainState:
 def train_step(
     state: TrainState, batch: dict, stage: int, cfg: Config, dist: Dist, stop_flag: bool
 ) -> tuple[dict, bool]:
-    """One optimiser step on ``batch``: forward, loss, finiteness check, backward, gradient
-    average, clip, step. Returns ``(record, stopping)``: the log record (without ``step`` /
-    ``lr``) and whether any process asked to stop (the flag rides on the loss all-reduce).
+    """One optimiser step on ``batch``: forward, loss, backward, gradient average, clip, then
+    one host read of the losses and the gradient norm (their finiteness checks), step. Returns
+    ``(record, stopping)``: the log record (without ``step`` / ``lr``) and whether any process
+    asked to stop (the flag rides on the loss all-reduce).
 
     Raises :class:`NonFiniteLoss` on a non-finite loss, gradient norm, or an op inside the model
     that refused a non-finite value (:class:`riskmm.errors.NonFiniteError`). Under torchrun an
@@ -303,16 +304,21 @@ def train_step(
     # otherwise wait in the loss all-reduce for ever); alone it is just raised.
     agree_on_failure(dist, failure)
     names = ["total", *sorted(k for k in losses if k != "total")]
-    mpc_failures = mpc_failure_count(outputs)
+    failures = mpc_failures(outputs)
     report = torch.stack([losses[k].detach().float().reshape(()) for k in names])
-    extra = [float(mpc_failures) if exists(mpc_failures) else 0.0, float(stop_flag)]
-    report = torch.cat([report, report.new_tensor(extra)])
-    report = all_reduce_sum(report, dist)  # one all-reduce: losses, failures, stop flag
-    terms = {
-        k: float(v) / dist.world for k, v in zip(names, report[: len(names)].tolist(), strict=True)
-    }
-    if not all(math.isfinite(v) for v in terms.values()):
-        raise mark_agreed(NonFiniteLoss(f"non-finite loss at {at}: {_one_line(terms)}"))
+    extra = [
+        failures.to(report) if exists(failures) else report.new_zeros(()),
+        report.new_tensor(float(stop_flag)),
+    ]
+    # One all-reduce (losses, MPC failures, stop flag), read on the host only after backward is
+    # queued: the step's one host sync is below.
+    report = all_reduce_sum(torch.cat([report, torch.stack(extra)]), dist)
+
+    def loss_terms(values: list[float]) -> dict[str, float]:
+        terms = {k: v / dist.world for k, v in zip(names, values[: len(names)], strict=True)}
+        if not all(math.isfinite(v) for v in terms.values()):
+            raise mark_agreed(NonFiniteLoss(f"non-finite loss at {at}: {_one_line(terms)}"))
+        return terms
 
     optimizer.zero_grad(set_to_none=True)
     try:
@@ -320,19 +326,20 @@ def train_step(
     except Exception as e:
         failure = _stop_for(e, at)
     if average_gradients(params, dist, failed=exists(failure)):  # a failure flag rides on it
+        loss_terms(report.tolist())  # a non-finite loss is the cause to report, as before
         raise_agreed(dist, failure)
     scaler.unscale_(optimizer)  # before the clip and the norm (averaging is linear: same flags)
     grads = [p.grad for p in params if exists(p.grad)]
     if exists(tc.grad_clip):
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
+        norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+    elif grads:
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
     else:
-        grad_norm = (
-            float(
-                torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
-            )
-            if grads
-            else 0.0
-        )
+        norm = report.new_zeros(())
+    # The host sync of the step: losses, failures, stop flag and gradient norm in one copy.
+    values = torch.cat([report, norm.detach().reshape(1).to(report)]).tolist()
+    terms = loss_terms(values)
+    grad_norm = values[-1]
     if not math.isfinite(grad_norm) and not scaler.enabled:  # an fp16 overflow is skipped
         raise mark_agreed(
             NonFiniteLoss(f"non-finite gradient norm at {at}, loss {terms['total']:.4g}")
@@ -345,10 +352,10 @@ def train_step(
     record["grad_norm"] = grad_norm if math.isfinite(grad_norm) else None
     if scaler.enabled:
         record["loss_scale"] = scaler.get_scale()
-    if exists(mpc_failures):
-        record["mpc_failures"] = report[len(names)].item()
+    if exists(failures):
+        record["mpc_failures"] = values[len(names)]
     record["_terms"] = terms
-    return record, report[-1].item() > 0
+    return record, values[len(names) + 1] > 0
 
 
 # ---- validation and best.pt (train.eval_every, train.select_metric)
@@ -407,7 +414,15 @@ def validate(
     model, metric = state.model, cfg.train.select_metric
     saved = rng_state()
     try:
-        result = evaluate(model, val_data, cfg, device=dist.device, n_boot=0, desc="validate")
+        result = evaluate(
+            model,
+            val_data,
+            cfg,
+            device=dist.device,
+            n_boot=0,
+            desc="validate",
+            batch_size=cfg.train.batch_size,  # the metrics do not depend on it; the speed does
+        )
     finally:
         set_rng_state(saved)
         model.train()

@@ -7,6 +7,8 @@ import json
 import os
 from pathlib import Path
 
+import torch
+
 
 def exists(v) -> bool:
     return v is not None
@@ -55,14 +57,21 @@ class RunLog:
             self.tb.close()
 
 
-def mpc_failure_count(outputs: dict) -> float | None:
-    """MPC problems of this forward that did not end optimal: ``outputs["mpc_failures"]`` if the
-    model reports it, else the count of ``plan_status != 0``; None without a planner."""
+def mpc_failures(outputs: dict) -> torch.Tensor | None:
+    """MPC problems of this forward that did not end optimal, as a 0-dim float32 tensor on the
+    outputs' device (no host sync): ``outputs["mpc_failures"]`` if the model reports it, else
+    the count of ``plan_status != 0``; None without a planner."""
     if "mpc_failures" in outputs:
-        return float(outputs["mpc_failures"])
+        return torch.as_tensor(outputs["mpc_failures"], dtype=torch.float32).reshape(())
     if "plan_status" in outputs:
-        return float((outputs["plan_status"] != 0).sum())
+        return (outputs["plan_status"] != 0).sum().float()
     return None
 
 
-__all__ = ["RunLog", "mpc_failure_count"]
+def mpc_failure_count(outputs: dict) -> float | None:
+    """:func:`mpc_failures` as a Python float (a host sync)."""
+    n = mpc_failures(outputs)
+    return None if n is None else float(n)
+
+
+__all__ = ["RunLog", "mpc_failure_count", "mpc_failures"]

@@ -49,6 +49,9 @@ from riskmm.ops.geometry import box_iou_bev, nms_bev
 
 SMOOTH_L1_BETA = 1.0 / 9.0
 CLS_PRIOR = 0.01  # initial anchor score (RetinaNet): keeps the early focal loss and NMS sane
+# Pairs whose bounding circles are further apart than this (m) skip the exact IoU (it is 0): a
+# margin far above float32 rounding at driving distances, so no overlapping pair is ever skipped.
+_CIRCLE_MARGIN = 0.05
 
 
 @dataclass
@@ -86,62 +89,96 @@ def assign_targets(
 
     With ``grid`` (the anchors are :func:`make_anchors` of it, flattened), the IoU is computed
     only for anchors whose cell lies within reach of some GT box (centre distance below the sum of
-    the half diagonals); the others cannot overlap a GT and are negatives."""
+    the half diagonals); the others cannot overlap a GT and are negatives.
+
+    The whole batch is assigned at once, without a loop over samples or boxes: the candidate
+    anchors of every sample, one aligned IoU call over each candidate × its sample's GT boxes,
+    and the per-anchor and per-GT maxima on a ``[B, M_max, G]`` table padded with -1 (below any
+    IoU, so padding never wins a maximum; pairs whose bounding circles do not meet hold IoU 0). A
+    constant number of host syncs, whatever the number of samples or boxes."""
     b_n, n = gt_boxes.shape[0], anchors.shape[0]
-    dev = anchors.device
+    dev, dtype = anchors.device, anchors.dtype
     labels = torch.zeros(b_n, n, dtype=torch.int64, device=dev)
     gt_index = torch.full((b_n, n), -1, dtype=torch.int64, device=dev)
-    box = torch.zeros(b_n, n, 7, dtype=anchors.dtype, device=dev)
+    box = torch.zeros(b_n, n, 7, dtype=dtype, device=dev)
     direction = torch.zeros(b_n, n, dtype=torch.int64, device=dev)
-    for b in range(b_n):
-        rows = torch.nonzero(gt_mask[b].to(dev)).squeeze(1)
-        if rows.numel() == 0:
-            continue
-        gt = gt_boxes[b, rows].to(dev, anchors.dtype)
-        cand = _candidates(anchors, gt, grid)  # [M] flat anchor indices
-        if cand.numel() == 0:
-            continue
-        iou = box_iou_bev(bev(anchors[cand]), bev(gt)).to(anchors.dtype)  # [M, G']
-        same = anchor_class[cand, None] == gt_classes[b, rows].to(dev)[None]
-        iou = torch.where(same, iou, torch.zeros_like(iou))
-        best_iou, best_gt = iou.max(1)  # per anchor
-        lab = torch.full((cand.numel(),), -1, dtype=torch.int64, device=dev)
-        lab[best_iou < neg_iou] = 0
-        lab[(best_iou >= pos_iou) & (best_iou > 0)] = 1
-        # Every GT keeps its best anchor, even below pos_iou (a GT between anchors, rotated).
-        gt_best_iou, gt_best_anchor = iou.max(0)  # per GT
-        has = gt_best_iou > 0
-        lab[gt_best_anchor[has]] = 1
-        best_gt[gt_best_anchor[has]] = torch.nonzero(has).squeeze(1)
-        pos = lab == 1
-        idx = cand[pos]
-        labels[b, cand] = lab
-        gt_index[b, idx] = rows[best_gt[pos]]
-        matched = gt[best_gt[pos]]
-        box[b, idx] = encode_boxes(matched, anchors[idx])
-        direction[b, idx] = direction_target(matched[:, 6])
-    return DetectionTargets(labels, gt_index, box, direction)
+    out = DetectionTargets(labels, gt_index, box, direction)
+    g_n = gt_boxes.shape[1]
+    if b_n == 0 or n == 0 or g_n == 0:
+        return out
+    valid = gt_mask.to(dev).bool()  # [B, G]
+    gt = gt_boxes.to(dev, dtype)  # [B, G, 7]
+    gt_cls = gt_classes.to(dev)
+    # Candidates [B, N]: (sample, anchor) pairs to test, in flat anchor order per sample.
+    cand_b, cand_a = _candidates(anchors, gt, valid, grid).nonzero(as_tuple=True)
+    k = cand_b.numel()
+    if k == 0:
+        return out
+    per_sample = torch.bincount(cand_b, minlength=b_n)
+    slot = torch.arange(k, device=dev) - (torch.cumsum(per_sample, 0) - per_sample)[cand_b]
+    m_max = int(per_sample.max())
+    # One aligned IoU call over the pairs (candidate, real GT box of its sample) whose bounding
+    # circles meet (with a margin); the other pairs cannot overlap: IoU 0.
+    radius = 0.5 * torch.hypot(anchors[:, 3], anchors[:, 4])
+    gt_radius = 0.5 * torch.hypot(gt[..., 3], gt[..., 4])  # [B, G]
+    gap = torch.hypot(
+        anchors[cand_a, None, 0] - gt[cand_b, :, 0], anchors[cand_a, None, 1] - gt[cand_b, :, 1]
+    ) - (radius[cand_a, None] + gt_radius[cand_b])  # [K, G]
+    meet = valid[cand_b] & (gap <= _CIRCLE_MARGIN)
+    pair_k, pair_g = meet.nonzero(as_tuple=True)
+    pb, pa = cand_b[pair_k], cand_a[pair_k]
+    iou_p = box_iou_bev(bev(anchors[pa]), bev(gt[pb, pair_g]), aligned=True).to(dtype)
+    iou_p = torch.where(anchor_class[pa] == gt_cls[pb, pair_g], iou_p, torch.zeros_like(iou_p))
+    iou = torch.full((b_n, m_max, g_n), -1.0, dtype=dtype, device=dev)
+    iou[cand_b, slot] = torch.where(valid[cand_b], 0.0, -1.0).to(dtype)  # skipped pairs: 0
+    iou[pb, slot[pair_k], pair_g] = iou_p
+    best_iou, best_gt = iou.max(2)  # per candidate [B, M_max]
+    lab = torch.full((b_n, m_max), -1, dtype=torch.int64, device=dev)
+    lab[best_iou < neg_iou] = 0
+    lab[(best_iou >= pos_iou) & (best_iou > 0)] = 1
+    # Every GT keeps its best anchor, even below pos_iou (a GT between anchors, rotated).
+    gt_best_iou, gt_best_anchor = iou.max(1)  # per GT [B, G] (padded GTs: -1)
+    hb, hg = (gt_best_iou > 0).nonzero(as_tuple=True)
+    lab[hb, gt_best_anchor[hb, hg]] = 1
+    best_gt[hb, gt_best_anchor[hb, hg]] = hg
+    lab_k, gt_k = lab[cand_b, slot], best_gt[cand_b, slot]  # back to the candidates [K]
+    labels[cand_b, cand_a] = lab_k
+    pos = (lab_k == 1).nonzero().squeeze(1)
+    qb, qa, qg = cand_b[pos], cand_a[pos], gt_k[pos]
+    gt_index[qb, qa] = qg
+    matched = gt[qb, qg]
+    box[qb, qa] = encode_boxes(matched, anchors[qa])
+    direction[qb, qa] = direction_target(matched[:, 6])
+    return out
 
 
-def _candidates(anchors: torch.Tensor, gt: torch.Tensor, grid: BevGrid | None) -> torch.Tensor:
-    """Flat indices of the anchors that can overlap one of ``gt [G, 7]`` (all without a grid)."""
-    n = anchors.shape[0]
+def _candidates(
+    anchors: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, grid: BevGrid | None
+) -> torch.Tensor:
+    """``[B, N]`` bool: the anchors that can overlap one of sample b's real boxes ``gt [B, G,
+    7]`` (``valid [B, G]``); every anchor of a sample with a box when there is no grid.
+
+    A box reaches the cells whose centres lie in its square window of half side = its half
+    diagonal + the largest anchor's + one cell (the window is on cell centres); vectorised over
+    all boxes, with the windows' union per sample as one ``[B, H, G] @ [B, G, W]`` product."""
+    b_n, n = valid.shape[0], anchors.shape[0]
     if grid is None:
-        return torch.arange(n, device=anchors.device)
+        return valid.any(1, keepdim=True).expand(b_n, n)
     h, w = grid.shape
-    n_anchor = n // (h * w)
-    reach = 0.5 * torch.hypot(anchors[:, 3], anchors[:, 4]).max().item()
-    near = torch.zeros(h, w, dtype=torch.bool)
     res = grid.resolution
-    half_diag = 0.5 * torch.hypot(gt[:, 3], gt[:, 4])
-    for (x, y), r in zip(gt[:, :2].tolist(), half_diag.tolist(), strict=True):
-        r = r + reach + res  # + one cell: the window is on cell centres
-        j0, j1 = math.floor((x - r - grid.x_min) / res), math.ceil((x + r - grid.x_min) / res)
-        i0, i1 = math.floor((y - r - grid.y_min) / res), math.ceil((y + r - grid.y_min) / res)
-        near[max(i0, 0) : max(i1, 0), max(j0, 0) : max(j1, 0)] = True
-    cells = torch.nonzero(near.reshape(-1)).squeeze(1).to(anchors.device)  # [M_c]
-    offsets = torch.arange(n_anchor, device=anchors.device)[:, None] * (h * w)
-    return (offsets + cells[None]).reshape(-1)
+    f64 = torch.float64
+    reach = (0.5 * torch.hypot(anchors[:, 3], anchors[:, 4])).max().to(f64)
+    r = (0.5 * torch.hypot(gt[..., 3], gt[..., 4])).to(f64) + reach + res  # [B, G]
+    x, y = gt[..., 0].to(f64), gt[..., 1].to(f64)
+    j0, j1 = torch.floor((x - r - grid.x_min) / res), torch.ceil((x + r - grid.x_min) / res)
+    i0, i1 = torch.floor((y - r - grid.y_min) / res), torch.ceil((y + r - grid.y_min) / res)
+    cols = torch.arange(w, dtype=f64, device=gt.device)
+    rows = torch.arange(h, dtype=f64, device=gt.device)
+    in_cols = (cols >= j0[..., None]) & (cols < j1[..., None]) & valid[..., None]  # [B, G, W]
+    in_rows = (rows >= i0[..., None]) & (rows < i1[..., None])  # [B, G, H]
+    hits = torch.bmm(in_rows.transpose(1, 2).float(), in_cols.float())  # [B, H, W] boxes
+    near = (hits > 0).reshape(b_n, 1, h * w)
+    return near.expand(b_n, n // (h * w), h * w).reshape(b_n, n)
 
 
 def sigmoid_focal_loss(

@@ -37,12 +37,11 @@ def split_clouds(
     if bool((point_cloud[1:] >= point_cloud[:-1]).all()):  # collate's layout: already grouped
         order = torch.arange(point_cloud.numel(), device=points.device)
     pc = point_cloud[order]
-    lo = torch.searchsorted(pc, clouds)
-    hi = torch.searchsorted(pc, clouds, right=True)
-    sizes = (hi - lo).tolist()
-    rows = torch.cat(
-        [order[a:b] for a, b in zip(lo.tolist(), hi.tolist(), strict=True)] or [order[:0]]
-    )
+    sizes = (
+        torch.searchsorted(pc, clouds, right=True) - torch.searchsorted(pc, clouds)
+    ).tolist()  # the sizes on the host (one sync, whatever the number of clouds)
+    # pc is sorted and clouds ascending: the points of the wanted clouds, cloud after cloud.
+    rows = order[torch.isin(pc, clouds)]
     return list(torch.split(points[rows], sizes)), rows
 
 

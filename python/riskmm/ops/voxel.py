@@ -138,24 +138,28 @@ def voxelize_batch(
 
 
 def _batch_torch(pts, vs, pr, mp, mv) -> Voxels:
-    parts = [
-        voxelize_torch(p, voxel_size=vs, pc_range=pr, max_points=mp, max_voxels=mv) for p in pts
-    ]
-    coords = [
-        torch.cat([torch.full_like(c[:, :1], b), c], dim=1) for b, (_, c, _) in enumerate(parts)
-    ]
-    return (
-        torch.cat([v for v, _, _ in parts]),
-        torch.cat(coords),
-        torch.cat([n for _, _, n in parts]),
-    )
+    """The batch twin in one vectorised pass over all clouds (no per-cloud loop or sync)."""
+    cat, cloud = _packed(pts)
+    return _voxelize_packed(cat, cloud, len(pts), vs, pr, mp, mv, batch=True)
 
 
-def _first_appearance(pts: torch.Tensor, vs, pr):
+def _packed(pts: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The concatenated clouds and each point's cloud index (from the shapes: no sync)."""
+    dev = pts[0].device
+    sizes = torch.tensor([p.shape[0] for p in pts], dtype=torch.long)
+    cloud = torch.repeat_interleave(torch.arange(len(pts)), sizes).to(dev, non_blocking=True)
+    return torch.cat([p.detach() for p in pts]), cloud
+
+
+def _first_appearance(pts: torch.Tensor, vs, pr, cloud: torch.Tensor | None = None):
     """The torch twins' grid rule (spconv's): cell = floor((p − min) / size), points outside the
     grid or non-finite dropped, voxels numbered by first appearance. Returns ``idx [K]`` (kept
     points, input order), ``vid [K]`` (their voxel numbers) and ``coords [U, 3]`` int64 (z, y, x)
-    of the voxels in number order."""
+    of the voxels in number order.
+
+    With ``cloud [N]`` (each point's cloud index, non-decreasing: concatenated clouds) a voxel is
+    a (cloud, cell) pair, so the voxels of cloud b come after those of cloud b − 1 and each cloud's
+    are numbered by first appearance in it; ``coords`` is then ``[U, 4]`` (cloud, z, y, x)."""
     gx, gy, gz = grid_size(vs, pr)
     dev = pts.device
     lo = torch.tensor(pr[:3], dtype=torch.float32, device=dev)
@@ -166,6 +170,9 @@ def _first_appearance(pts: torch.Tensor, vs, pr):
     idx = inside.nonzero().squeeze(1)
     ci = cell[idx].long()
     lin = (ci[:, 2] * gy + ci[:, 1]) * gx + ci[:, 0]
+    cells_per_cloud = gx * gy * gz
+    if cloud is not None:
+        lin = lin + cloud[idx] * cells_per_cloud
     uniq, inv = torch.unique(lin, return_inverse=True)
     u = uniq.numel()
     first = torch.full((u,), idx.numel(), dtype=torch.long, device=dev)
@@ -174,8 +181,44 @@ def _first_appearance(pts: torch.Tensor, vs, pr):
     rank = torch.empty_like(order)
     rank[order] = torch.arange(u, device=dev)
     cells = uniq[order]
-    coords = torch.stack([cells // (gx * gy), (cells // gx) % gy, cells % gx], dim=1)
-    return idx, rank[inv], coords
+    zyx = [(cells // (gx * gy)) % gz, (cells // gx) % gy, cells % gx]
+    if cloud is not None:
+        zyx.insert(0, cells // cells_per_cloud)
+    return idx, rank[inv], torch.stack(zyx, dim=1)
+
+
+def _voxelize_packed(pts, cloud, n_clouds, vs, pr, mp, mv, *, batch: bool) -> Voxels:
+    """:func:`voxelize_torch` of the concatenated clouds ``pts`` with point cloud indices
+    ``cloud`` (``None``: one cloud), ``max_voxels`` per cloud; coords ``[M, 4]`` if ``batch``."""
+    dev, n_feat = pts.device, pts.shape[1]
+    idx, vid, coords = _first_appearance(pts, vs, pr, cloud if batch else None)
+    u = coords.shape[0]
+    # Slot = position among the voxel's points in input order (stable sort keeps that order).
+    sorted_vid, perm = torch.sort(vid, stable=True)
+    counts = torch.bincount(vid, minlength=u)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.empty_like(vid)
+    slot[perm] = torch.arange(vid.numel(), device=dev) - starts[sorted_vid]
+    # The voxel's number within its cloud decides the max_voxels cap.
+    if batch:
+        per_cloud = torch.bincount(coords[:, 0], minlength=n_clouds)
+        first_of = torch.cumsum(per_cloud, 0) - per_cloud
+        kept_voxel = torch.arange(u, device=dev) - first_of[coords[:, 0]] < mv
+    else:
+        kept_voxel = torch.arange(u, device=dev) < mv
+    new_number = torch.cumsum(kept_voxel, 0) - 1  # the voxels' rows after the cap
+    m = int(kept_voxel.sum()) if batch else min(u, mv)
+    keep = kept_voxel[vid] & (slot < mp)
+    # The Rust path's rule: an output that cannot exist is a MemoryError.
+    if m * mp * n_feat * 4 > sys.maxsize:
+        raise MemoryError(f"voxels: [{m}, {mp}, {n_feat}] float32 does not fit in memory")
+    try:
+        voxels = torch.zeros((m, mp, n_feat), dtype=torch.float32, device=dev)
+    except RuntimeError as e:  # torch's allocation failure (torch.OutOfMemoryError on GPUs)
+        raise MemoryError(f"voxels: cannot allocate [{m}, {mp}, {n_feat}] float32: {e}") from e
+    voxels[new_number[vid[keep]], slot[keep]] = pts[idx[keep]]
+    num_points = counts[kept_voxel].clamp(max=mp)  # counts is indexed by voxel number
+    return voxels, coords[kept_voxel].to(torch.int32), num_points.to(torch.int32)
 
 
 def voxelize_torch(
@@ -191,29 +234,7 @@ def voxelize_torch(
     vs, pr = _config(voxel_size, pc_range)
     mp = positive_int(max_points, "max_points")
     mv = positive_int(max_voxels, "max_voxels")
-    dev, n_feat = pts.device, pts.shape[1]
-    idx, vid, coords = _first_appearance(pts, vs, pr)
-    u = coords.shape[0]
-    # Slot = position among the voxel's points in input order (stable sort keeps that order).
-    sorted_vid, perm = torch.sort(vid, stable=True)
-    counts = torch.bincount(vid, minlength=u)
-    starts = torch.cumsum(counts, 0) - counts
-    slot = torch.empty_like(vid)
-    slot[perm] = torch.arange(vid.numel(), device=dev) - starts[sorted_vid]
-
-    m = min(u, mv)
-    keep = (vid < m) & (slot < mp)
-    # The Rust path's rule: an output that cannot exist is a MemoryError.
-    if m * mp * n_feat * 4 > sys.maxsize:
-        raise MemoryError(f"voxels: [{m}, {mp}, {n_feat}] float32 does not fit in memory")
-    try:
-        voxels = torch.zeros((m, mp, n_feat), dtype=torch.float32, device=dev)
-    except RuntimeError as e:  # torch's allocation failure (torch.OutOfMemoryError on GPUs)
-        raise MemoryError(f"voxels: cannot allocate [{m}, {mp}, {n_feat}] float32: {e}") from e
-    voxels[vid[keep], slot[keep]] = pts[idx[keep]]
-    coords = coords[:m]
-    num_points = counts[:m].clamp(max=mp)  # counts is indexed by voxel number
-    return voxels, coords.to(torch.int32), num_points.to(torch.int32)
+    return _voxelize_packed(pts, None, 1, vs, pr, mp, mv, batch=False)
 
 
 def _check_pillars(voxels, num_points, coords):
@@ -367,13 +388,12 @@ def _check_clouds(clouds: object) -> list[torch.Tensor]:
 
 
 def _dynamic_batch_torch(pts, vs, pr) -> DynamicVoxels:
-    coords, pvs, m = [], [], 0
-    for b, p in enumerate(pts):
-        c, pv = voxelize_dynamic_torch(p, voxel_size=vs, pc_range=pr)
-        coords.append(torch.cat([torch.full_like(c[:, :1], b), c], dim=1))
-        pvs.append(torch.where(pv >= 0, pv + m, pv))
-        m += c.shape[0]
-    return torch.cat(coords), torch.cat(pvs)
+    """The batch twin in one vectorised pass over all clouds (no per-cloud loop or sync)."""
+    cat, cloud = _packed(pts)
+    idx, vid, coords = _first_appearance(cat, vs, pr, cloud)
+    point_voxel = torch.full((cat.shape[0],), -1, dtype=torch.int64, device=cat.device)
+    point_voxel[idx] = vid
+    return coords.to(torch.int32), point_voxel
 
 
 def voxelize_dynamic_torch(
