@@ -159,3 +159,23 @@ def test_empty_inputs():
         )
         assert t.labels.shape == (b_n, anchors.shape[0]) and not bool(t.labels.any())
         assert bool((t.gt_index == -1).all()) and not bool(t.box.any())
+
+
+def test_host_syncs_do_not_grow_with_samples_or_boxes():
+    """The count of syncing calls (tests/_syncs.py) is the same for 1 sample with 2 boxes and 4
+    samples with 12 boxes each; the per-box reference's grows with both."""
+    from _syncs import CountSyncs
+
+    demo = load_config("demo")
+    head = DetectionHead(demo.model, demo.data.bev_grid())
+    counts, ref = [], []
+    for b_n, boxes in ((1, 2), (4, 12)):
+        batch = toy_batch(demo.data, batch_size=b_n, boxes=boxes, seed=0)
+        args = (head.anchors, head.anchor_class, batch["gt_boxes"], batch["gt_classes"])
+        args = (*args, batch["gt_mask"], 0.6, 0.45, head.grid)
+        for fn, out in ((assign_targets, counts), (reference_assign, ref)):
+            with CountSyncs() as c:
+                fn(*args)
+            out.append(c.total)
+    assert counts[0] == counts[1] <= 12, counts
+    assert ref[1] > 3 * ref[0], ref

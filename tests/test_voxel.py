@@ -723,3 +723,16 @@ def test_batch_twins_take_one_pass_over_all_clouds(monkeypatch):
     assert torch.equal(c, ops.voxelize_dynamic_batch(clouds_, voxel_size=VS, pc_range=PR)[0])
     got = ops.voxelize_batch(clouds_, voxel_size=VS, pc_range=PR, max_points=4, max_voxels=50)
     assert all(torch.equal(a, b) for a, b in zip((v, bc, n), got, strict=True))
+
+
+def test_batch_twins_syncs_do_not_grow_with_the_clouds():
+    from _syncs import CountSyncs
+
+    totals = []
+    for n in (1, 12):
+        clouds_ = [torch.from_numpy(_sweep(300, s)) for s in range(n)]
+        with CountSyncs() as c:
+            ops.voxel._dynamic_batch_torch(clouds_, VS, PR)
+            ops.voxel._batch_torch(clouds_, VS, PR, 4, 50)
+        totals.append(c.total)
+    assert totals[0] == totals[1], totals
