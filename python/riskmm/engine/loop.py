@@ -14,10 +14,11 @@ stage 2 for ``steps_stage1 + steps_stage2`` steps (the same optimiser budget as 
 the paper's Table III baseline). ``train.epochs_stage*`` replace the step counts with ``epochs ×
 batches per epoch``.
 
-Optimiser and schedule: each stage is its own AdamW run (``train.lr``, ``train.weight_decay``) with
-its own schedule: linear warm-up over ``train.warmup_steps``, then cosine annealing from ``lr`` to
-``lr_min_ratio × lr`` at the stage's last step. The optimiser is rebuilt at the start of stage 2
-(stage 1's moments belong to a different objective).
+Optimiser and schedule: each stage is its own AdamW run (``train.lr``, ``train.weight_decay``;
+torch's fused kernel on CUDA) with its own schedule: linear warm-up over ``train.warmup_steps``,
+then cosine annealing from ``lr`` to ``lr_min_ratio × lr`` at the stage's last step. The
+optimiser is rebuilt at the start of stage 2 (stage 1's moments belong to a different
+objective).
 
 Data order: epoch ``e`` visits ``numpy.random.default_rng([seed, e]).permutation(n)``, split over
 the processes like ``DistributedSampler`` (padded by wrapping to a multiple of the world size,
@@ -650,7 +651,10 @@ def _train(
     log = RunLog(run_dir, enabled=dist.main, resume_step=ckpt["step"] if exists(ckpt) else None)
 
     def make_optimizer():
-        return torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+        # On CUDA the fused kernel: one launch for all parameters and no host read of the step
+        # counts. On the CPU torch's default implementation (the numbers of every CPU run).
+        fused = True if dist.device.type == "cuda" else None
+        return torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay, fused=fused)
 
     state = TrainState(
         model=model,
