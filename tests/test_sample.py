@@ -478,7 +478,7 @@ def test_cropping_keeps_every_point_the_voxeliser_keeps(scene_root):
     cloud = np.concatenate([pts, rng.uniform(0, 1, (4000, 1)).astype(np.float32)], 1)
     cloud[:5, 0] = np.nan
     cloud[5:8, 3] = np.inf
-    kept = cloud[ds._in_grid(cloud)]
+    kept = ds._crop(cloud)
     assert 0 < len(kept) < len(cloud) and np.isfinite(kept).all()
     full, cropped = _voxels(torch.from_numpy(cloud), cfg), _voxels(torch.from_numpy(kept), cfg)
     for a, b in zip(full, cropped, strict=True):

@@ -84,6 +84,15 @@ def raycast_lidar(
     seed: int,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32]]: ...
 
+# ---- the sample builder's LiDAR stage ---- (crates/riskmm_core/src/points.rs; riskmm.data._points)
+def move_and_crop(
+    clouds: list[npt.NDArray[np.float32]],
+    moves: list[npt.NDArray[np.float64] | None],
+    cloud_ids: list[int],
+    lo: tuple[float, float, float],
+    hi: tuple[float, float, float],
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]: ...
+
 # ---- mpc ---- (crates/riskmm_core/src/mpc; validated and wrapped by riskmm.ops.mpc)
 # Inputs, X, U and gradients are float32 (mpc_solve_f32) or float64 (mpc_solve_f64); `status` is
 # uint8 (STATUS_*). The solver state the backward pass reuses stays in Rust, in the returned

@@ -9,6 +9,7 @@ pub mod geometry;
 pub mod lidar;
 mod mem;
 pub mod mpc;
+pub mod points;
 pub mod voxel;
 
 #[cfg(feature = "python")]

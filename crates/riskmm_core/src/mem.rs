@@ -31,6 +31,14 @@ pub(crate) fn try_with_capacity<T>(n: usize, what: &str) -> Result<Vec<T>> {
     Ok(v)
 }
 
+/// [`try_with_capacity`] for a large output that is written once, in full, before it is read:
+/// its buffer is advised to use transparent huge pages (see [`advise_huge_pages`]).
+pub(crate) fn try_with_capacity_huge<T>(n: usize, what: &str) -> Result<Vec<T>> {
+    let mut v = try_with_capacity(n, what)?;
+    advise_huge_pages(v.as_mut_ptr() as *mut u8, n * std::mem::size_of::<T>());
+    Ok(v)
+}
+
 /// `n` copies of `value`, or `OutOfMemory`.
 pub(crate) fn try_filled<T: Clone>(n: usize, value: T, what: &str) -> Result<Vec<T>> {
     let mut v = try_with_capacity(n, what)?;

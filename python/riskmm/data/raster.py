@@ -27,6 +27,7 @@ exist. ``gather_cell_map`` expands that to the paper's ``[H, W, N_m, N_w, N_a]``
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -210,6 +211,16 @@ def map_segments(polylines, n_waypoints: int, spacing: float) -> MapSegments:
     return MapSegments(np.stack(pts), np.stack(dirs), np.stack(masks), np.asarray(classes))
 
 
+@functools.lru_cache(maxsize=16)
+def _cell_centres(grid: BevGrid) -> np.ndarray:
+    """The centres of ``grid``'s cells, ``[H*W, 2]`` (x, y), row-major; cached per grid (and
+    read-only)."""
+    xs, ys = grid.centres()
+    centres = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+    centres.setflags(write=False)
+    return centres
+
+
 def map_cell_features(
     segments: MapSegments,
     world_to_ego: np.ndarray,
@@ -253,16 +264,19 @@ def map_cell_features(
     cell_index = np.full((h, w, n_polylines), -1, dtype=np.int64)
     if s == 0:
         return feats, mask, cell_index
-    xs, ys = grid.centres()
-    centres = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)  # [H*W, 2], row-major
+    centres = _cell_centres(grid)
     k = min(n_polylines, s)
     dist, nn = cKDTree(seg_centre).query(
         centres, k=k, distance_upper_bound=float(np.nextafter(max_distance, math.inf))
     )
     dist, nn = dist.reshape(len(centres), k), nn.reshape(len(centres), k)
-    # Ties (e.g. symmetric layouts) by the lower segment index, independently of the tree.
-    order = np.lexsort((nn, dist), axis=-1)
-    dist, nn = np.take_along_axis(dist, order, -1), np.take_along_axis(nn, order, -1)
+    # The tree lists each cell's segments by distance; ties (e.g. symmetric layouts) go to the
+    # lower segment index, independently of the tree: only the rows with a tie are re-sorted.
+    tied = np.nonzero(((dist[:, 1:] == dist[:, :-1]) & np.isfinite(dist[:, 1:])).any(1))[0]
+    if len(tied):
+        d, n = dist[tied], nn[tied]
+        order = np.lexsort((n, d), axis=-1)
+        dist[tied], nn[tied] = np.take_along_axis(d, order, -1), np.take_along_axis(n, order, -1)
     cell_index.reshape(-1, n_polylines)[:, :k] = np.where(np.isfinite(dist), nn, -1)
     return feats, mask, cell_index
 

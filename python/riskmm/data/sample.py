@@ -61,7 +61,8 @@ pose and range check all use ``s_a``; the ego always uses t.
 
 Building a sample is a short sequence of stages, each returning a small dataclass (see
 ``V2XSampleDataset.__getitem__``): agents (delay, range, noisy poses) → LiDAR → ground truth →
-occupancy / flow → planner → map. Everything is numpy; no Rust op runs in the builder.
+occupancy / flow → planner → map. Everything is numpy except the LiDAR stage's move, crop and
+concatenation, one Rust call (``riskmm.data._points``).
 
 Workers: samples are identical for any ``num_workers``, forked or spawned. :func:`make_loader` uses
 persistent workers. Vector maps are cached per process (``load_scene_map``).
@@ -90,6 +91,7 @@ from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from riskmm.batch import keys as batch_keys
 from riskmm.config import SampleConfig
+from riskmm.data._points import move_and_crop
 from riskmm.data.index import AgentIndex, cache_enabled, index_scenarios
 from riskmm.data.raster import (
     MapSegments,
@@ -462,7 +464,7 @@ class V2XSampleDataset(Dataset):
         n_a = len(agents.ids)
         hist_valid = np.zeros((n_a, th), bool)
         age = np.zeros((n_a, th))
-        clouds, keeps, cloud_ids = [], [], []
+        clouds, moves, cloud_ids = [], [], []
         for ai, (aid, s) in enumerate(zip(agents.ids, agents.sent, strict=True)):
             af = scene.frames[aid]
             latest_inv = invert(af[s].lidar_to_world)
@@ -478,46 +480,19 @@ class V2XSampleDataset(Dataset):
                 hist_to_latest = latest_inv @ f.lidar_to_world
                 # The latest frame (and a standing infrastructure unit) needs no move.
                 moved = np.abs(hist_to_latest - _EYE4).max() > 1e-9
-                pts = np.require(pts, np.float32, "CW")  # ours to change (a fresh read)
-                clouds.append(pts)
-                keeps.append(self._move_and_crop(pts, hist_to_latest if moved else None))
+                clouds.append(np.require(pts, np.float32, "C"))
+                moves.append(hist_to_latest if moved else None)
                 cloud_ids.append(ai * th + k)
                 hist_valid[ai, k] = True
-        # Cropped straight into one array: few allocations, as page faults cost more than the
-        # arithmetic here.
-        sizes = [int(keep.sum()) for keep in keeps]
-        points = np.empty((sum(sizes), 4), np.float32)
-        start = 0
-        for pts, keep, n in zip(clouds, keeps, sizes, strict=True):
-            if n == len(pts):
-                points[start : start + n] = pts
-            else:  # np.compress: much faster than boolean indexing of rows
-                np.compress(keep, pts, axis=0, out=points[start : start + n])
-            start += n
-        point_cloud = np.repeat(np.asarray(cloud_ids, np.int64), sizes)
+        # One Rust pass (riskmm.data._points): moved, cropped and concatenated straight into the
+        # output, with the cloud of each point.
+        points, point_cloud = move_and_crop(clouds, moves, cloud_ids, self._grid_lo, self._grid_hi)
         return _Lidar(points, point_cloud, hist_valid, age)
 
-    def _move_and_crop(self, pts: np.ndarray, move: np.ndarray | None) -> np.ndarray:
-        """Applies ``move`` to ``pts [N, 4]`` in place (if any) and returns which points are
-        finite and inside the voxel grid (module docstring, LiDAR). One pass: the moved columns
-        are checked while they are contiguous temporaries."""
-        if move is None:
-            x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-        else:
-            r = move[:3, :3].astype(np.float32)
-            o = move[:3, 3].astype(np.float32)
-            x0, y0, z0 = pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy()
-            x, y, z = (r[i, 0] * x0 + r[i, 1] * y0 + r[i, 2] * z0 + o[i] for i in range(3))
-            pts[:, 0], pts[:, 1], pts[:, 2] = x, y, z
-        lo, hi = self._grid_lo, self._grid_hi
-        keep = np.isfinite(pts[:, 3])
-        for i, c in enumerate((x, y, z)):
-            keep &= (c >= lo[i]) & (c <= hi[i])  # NaN compares False
-        return keep
-
-    def _in_grid(self, pts: np.ndarray) -> np.ndarray:
-        """Which points are finite and inside the voxel grid (module docstring, LiDAR)."""
-        return self._move_and_crop(pts, None)
+    def _crop(self, pts: np.ndarray) -> np.ndarray:
+        """The points of ``pts [N, 4]`` that are finite and inside the voxel grid (module
+        docstring, LiDAR), as ``_lidar`` keeps them."""
+        return move_and_crop([pts], [None], [0], self._grid_lo, self._grid_hi)[0]
 
     def _ground_truth(self, scene: _Scene, agents: _Agents, t: int) -> _GroundTruth:
         """Stage 3: the GT union at t .. t + 5F, the ego's own box found and removed, the objects

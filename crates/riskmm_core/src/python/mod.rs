@@ -5,7 +5,8 @@
 //! * [`voxel`]: fixed-size and dynamic pillars, PointPillars point features;
 //! * [`geometry`]: BEV box IoU / overlap / NMS, time to collision;
 //! * [`lidar`]: the ray-cast LiDAR of the synthetic scenes;
-//! * [`mpc`]: the planner's solve and the opaque `MpcFactorization` its backward pass reuses.
+//! * [`mpc`]: the planner's solve and the opaque `MpcFactorization` its backward pass reuses;
+//! * [`points`]: the training-sample builder's LiDAR stage (move, crop, concatenate clouds).
 //!
 //! Arrays arrive as rust-numpy read-only views and are copied into owned buffers before the GIL is
 //! released (another Python thread could otherwise mutate them mid-computation); results leave as
@@ -15,6 +16,7 @@
 mod geometry;
 mod lidar;
 mod mpc;
+mod points;
 mod pool;
 mod voxel;
 
@@ -79,5 +81,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     geometry::register(m)?;
     lidar::register(m)?;
     mpc::register(m)?;
+    points::register(m)?;
     Ok(())
 }
