@@ -203,7 +203,8 @@ def model_step(cfg_name: str, device: torch.device, points: int, steps: int, war
     host_batch = make_batch(cfg, points)
     n_clouds = int(host_batch["agent_hist_valid"][host_batch["agent_mask"]].sum())
     model = build_model(cfg).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=0.01)
+    fused = True if device.type == "cuda" else None  # as riskmm.engine.loop builds it
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=0.01, fused=fused)
     clock = Clock(device)
     marks = StageMarks(model, clock)
     step = step_fn(model, opt, host_batch, device, marks)

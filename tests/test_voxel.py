@@ -736,3 +736,28 @@ def test_batch_twins_syncs_do_not_grow_with_the_clouds():
             ops.voxel._batch_torch(clouds_, VS, PR, 4, 50)
         totals.append(c.total)
     assert totals[0] == totals[1], totals
+
+
+def test_rust_core_reads_fortran_ordered_arrays_in_logical_order():
+    """``riskmm._core`` called directly with Fortran-ordered arrays (contiguous, but column-major
+    in memory) gives the C-ordered array's result: the bindings copy them in logical order."""
+    from riskmm import _core
+
+    pts = _sweep(2000, 5)
+    kw = ((0.5, 0.5, 8.0), (-40.0, -40.0, -4.0, 40.0, 40.0, 4.0))
+    f = np.asfortranarray(pts)
+    assert not f.flags.c_contiguous and f.flags.f_contiguous
+    for got, want in (
+        (_core.voxelize(f, *kw, 8, 10_000), _core.voxelize(pts, *kw, 8, 10_000)),
+        (_core.voxelize_dynamic(f, *kw), _core.voxelize_dynamic(pts, *kw)),
+        (
+            _core.voxelize_dynamic_batch([f, pts[:10]], *kw),
+            _core.voxelize_dynamic_batch([pts, pts[:10]], *kw),
+        ),
+    ):
+        assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    boxes = np.random.default_rng(0).uniform(1, 5, (6, 5))
+    assert np.array_equal(
+        _core.box_iou_bev(np.asfortranarray(boxes), boxes, False),
+        _core.box_iou_bev(boxes, boxes, False),
+    )

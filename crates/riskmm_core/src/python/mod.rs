@@ -20,6 +20,7 @@ mod points;
 mod pool;
 mod voxel;
 
+use numpy::PyUntypedArrayMethods;
 use pyo3::exceptions::{PyMemoryError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyType;
@@ -59,9 +60,21 @@ fn non_finite_error(msg: String) -> PyErr {
 fn owned<T: numpy::Element + Copy, D: numpy::ndarray::Dimension>(
     a: &numpy::PyReadonlyArray<'_, T, D>,
 ) -> Vec<T> {
-    match a.as_slice() {
-        Ok(s) => s.to_vec(),
-        Err(_) => a.as_array().iter().copied().collect(),
+    match c_slice(a) {
+        Some(s) => s.to_vec(),
+        None => a.as_array().iter().copied().collect(), // logical (row-major) order
+    }
+}
+
+/// The array's data as a row-major slice, or None where it is not C-contiguous. (`as_slice`
+/// alone also accepts a Fortran-ordered array, whose memory order is column-major.)
+fn c_slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
+    a: &'a numpy::PyReadonlyArray<'_, T, D>,
+) -> Option<&'a [T]> {
+    if a.is_c_contiguous() {
+        a.as_slice().ok()
+    } else {
+        None
     }
 }
 

@@ -9,7 +9,7 @@ use numpy::{
 use pyo3::prelude::*;
 
 use super::pool::{detached, pool};
-use super::{owned, shape_err};
+use super::{c_slice, owned, shape_err};
 use crate::error::Error;
 use crate::voxel::dynamic::{self as dynvox, DynamicVoxels};
 use crate::voxel::{self, VoxelConfig, Voxels};
@@ -125,7 +125,7 @@ fn dynamic_to_py(
 /// Phase 1 of the dynamic voxeliser (`dynvox::point_cells`) on the arrays themselves, with the
 /// GIL held: it is the only pass that reads the points, so it takes the place of the copy the
 /// other ops make before releasing the GIL (and writes 8 bytes a point instead of 4·F).
-/// Non-contiguous arrays are copied first.
+/// Arrays that are not C-contiguous (strided, Fortran-ordered) are copied first.
 fn dynamic_cells(
     py: Python<'_>,
     clouds: &[PyReadonlyArray2<'_, f32>],
@@ -134,14 +134,14 @@ fn dynamic_cells(
 ) -> PyResult<dynvox::PointCells> {
     let copies: Vec<Option<Vec<f32>>> = clouds
         .iter()
-        .map(|c| c.as_slice().is_err().then(|| owned(c)))
+        .map(|c| c_slice(c).is_none().then(|| owned(c)))
         .collect();
     let slices: Vec<&[f32]> = clouds
         .iter()
         .zip(&copies)
         .map(|(c, copy)| match copy {
             Some(v) => v.as_slice(),
-            None => c.as_slice().unwrap_or(&[]),
+            None => c_slice(c).unwrap_or(&[]),
         })
         .collect();
     Ok(pool(py)?.install(|| dynvox::point_cells(&slices, f, cfg))?)
