@@ -572,3 +572,16 @@ def test_discovery_matches_the_pathlib_walk(tmp_path):
     assert key(got) == key(_reference_discover(t, "train"))
     with pytest.raises(DataError, match="4.yaml: no LiDAR file 4.pcd or .bin beside it"):
         discover(t, "train")
+
+
+@pytest.mark.parametrize("progress, shown", [(None, False), (True, True), (False, False)])
+def test_the_index_progress_bar_follows_the_caller(root, monkeypatch, progress, shown):
+    """``V2XSampleDataset(progress=...)``: None shows the bar only for 20+ scenarios to parse (2
+    here), True whenever something is parsed, False never (``--no-progress``)."""
+    seen = []
+    real = index_mod.parse_agents
+    monkeypatch.setattr(
+        index_mod, "parse_agents", lambda t, w, progress: seen.append(progress) or real(t, w)
+    )
+    _build(root, progress=progress)
+    assert seen == [shown]

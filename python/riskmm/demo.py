@@ -235,7 +235,8 @@ def run_demo(
         say(f"cached set unreadable ({str(e)[:80]}...): synthesising again")
         ensure_data(out / "data", s, seed, progress, force=True)
         train_src = load_split(out / "data", "train", base, progress=progress)
-    test_ds = V2XSampleDataset(out / "data", "test", base.data)
+    bar = None if progress else False  # the index's progress bar, if it is built here
+    test_ds = V2XSampleDataset(out / "data", "test", base.data, progress=bar)
     keep = list(range(len(test_ds)))
     if s.eval_samples is not None and len(keep) > s.eval_samples:
         keep = np.linspace(0, len(keep) - 1, s.eval_samples).round().astype(int).tolist()
@@ -359,7 +360,8 @@ def run_demo(
 
     def make_source(c: Config) -> SampleSource:
         return SampleSource(
-            Subset(V2XSampleDataset(out / "data", "test", c.data), sweep_keep), in_memory=False
+            Subset(V2XSampleDataset(out / "data", "test", c.data, progress=bar), sweep_keep),
+            in_memory=False,
         )
 
     # ego_only encodes the ego's LiDAR alone: pose noise on the other agents never reaches it

@@ -69,7 +69,10 @@ def _run(args, model_factory) -> int:
     )
 
     def make_source(c: Config) -> SampleSource:
-        return SampleSource(V2XSampleDataset(args.data, args.split, c.data), in_memory=False)
+        ds = V2XSampleDataset(
+            args.data, args.split, c.data, progress=None if not args.no_progress else False
+        )
+        return SampleSource(ds, in_memory=False)
 
     source = make_source(cfg)
     if len(source) == 0:

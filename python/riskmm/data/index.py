@@ -444,11 +444,13 @@ def index_scenarios(
     *,
     cache: bool = True,
     workers: int | None = None,
+    progress: bool | None = None,
 ) -> list[dict[int, AgentIndex]]:
     """The index of each scenario (agent id -> :class:`AgentIndex`, for the agents and YAMLs
     discovery found): read from its cache file where the key matches, else parsed (in parallel
     over agents) and, with ``cache``, written for next time (not if its files changed less than
-    :data:`RACY_NS` ago)."""
+    :data:`RACY_NS` ago). ``progress``: a progress bar while parsing (None: when 20 or more
+    scenarios need it; False: never)."""
     scan_ns = time.time_ns()
     out: list[dict[int, AgentIndex] | None] = []
     keys: list[tuple[str, int] | None] = []
@@ -471,7 +473,8 @@ def index_scenarios(
         for i in todo
         for agent in scenarios[i].agents.values()
     ]
-    parsed = iter(parse_agents(tasks, workers, progress=len(todo) >= 20))
+    show = len(todo) >= 20 if progress is None else bool(progress) and len(todo) > 0
+    parsed = iter(parse_agents(tasks, workers, progress=show))
     for i in todo:
         sc = scenarios[i]
         agents = {aid: next(parsed) for aid in sc.agents}

@@ -252,6 +252,8 @@ class V2XSampleDataset(Dataset):
             cached beside the data, reused by every later dataset, rank and setting); False
             parses the YAMLs this dataset needs instead; None (default): on unless
             ``$RISKMM_INDEX_CACHE`` is ``0`` / ``false`` / ``off`` / ``no``.
+        progress: a progress bar while the index is first built (None, default: when 20 or more
+            scenarios need parsing; False: never).
     """
 
     def __init__(
@@ -261,6 +263,7 @@ class V2XSampleDataset(Dataset):
         config: SampleConfig | None = None,
         *,
         index_cache: bool | None = None,
+        progress: bool | None = None,
     ):
         self.cfg = config or SampleConfig()
         self.root = os.fspath(root)
@@ -278,7 +281,9 @@ class V2XSampleDataset(Dataset):
         # the samples need are parsed here (key frames, each sample's delayed frames and their
         # history, the ego's nearest raw neighbour for its speed); any other raw 10 Hz frame is
         # parsed when a sample first asks for it (see ``_AgentFrames``).
-        parsed = index_scenarios(scenarios) if cache_enabled(index_cache) else None
+        parsed = (
+            index_scenarios(scenarios, progress=progress) if cache_enabled(index_cache) else None
+        )
         for n_sc, sc in enumerate(scenarios):
             frames: dict[int, _AgentFrames] = {}
             for aid, agent in sc.agents.items():

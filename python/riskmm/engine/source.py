@@ -129,7 +129,7 @@ def load_split(
 
     from riskmm.data import V2XSampleDataset
 
-    dataset = V2XSampleDataset(root, split, cfg.data)
+    dataset = V2XSampleDataset(root, split, cfg.data, progress=None if progress else False)
     if len(dataset) == 0:
         raise ValueError(f"{os.fspath(root)}: no samples in split {split!r}")
     return SampleSource(
