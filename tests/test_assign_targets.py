@@ -164,7 +164,7 @@ def test_empty_inputs():
 def test_host_syncs_do_not_grow_with_samples_or_boxes():
     """The count of syncing calls (tests/_syncs.py) is the same for 1 sample with 2 boxes and 4
     samples with 12 boxes each; the per-box reference's grows with both."""
-    from _syncs import CountSyncs
+    from riskmm.engine.syncs import CountSyncs
 
     demo = load_config("demo")
     head = DetectionHead(demo.model, demo.data.bev_grid())

@@ -726,7 +726,7 @@ def test_batch_twins_take_one_pass_over_all_clouds(monkeypatch):
 
 
 def test_batch_twins_syncs_do_not_grow_with_the_clouds():
-    from _syncs import CountSyncs
+    from riskmm.engine.syncs import CountSyncs
 
     totals = []
     for n in (1, 12):

@@ -1,11 +1,20 @@
-"""A CPU stand-in for CUDA's sync debug mode: counts the aten calls that make the host wait for
-the device when the tensors are on a GPU (data-dependent output sizes, and scalar reads such as
-``.item()``, ``int()``, ``bool()``). ``.tolist()`` does not dispatch on the CPU, so it is not
-counted; the numbers are a lower bound, good for "does it grow with the input?" checks."""
+"""A CPU stand-in for CUDA's sync debug mode (``torch.cuda.set_sync_debug_mode``): counts the aten
+calls that make the host wait for the device when the tensors are on a GPU: data-dependent output
+sizes (``nonzero``, ``unique``, boolean indexing, ...) and scalar reads (``.item()``, ``int()``,
+``bool()``, ``float()`` of a tensor). ``.tolist()`` does not dispatch on the CPU, so it is not
+counted, and a scalar read of a tensor that lives on the CPU even under CUDA (AdamW's step counts)
+is; the count is for "does it grow with the input?" checks and before / after comparisons, not a
+GPU measurement (``benches/gpu.py`` makes that).
+
+    with CountSyncs(sites=True) as c:
+        step()
+    c.total, c.by_op, c.sites.most_common(5)
+"""
 
 from __future__ import annotations
 
 import collections
+import traceback
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -26,22 +35,42 @@ _SYNCING = {
 
 
 class CountSyncs(TorchDispatchMode):
-    """``with CountSyncs() as c: ...``; then ``c.total`` and ``c.by_op``."""
+    """``with CountSyncs() as c: ...``; then ``c.total``, ``c.by_op`` and (with ``sites=True``)
+    ``c.sites``: the counts per riskmm source line (``path:line``) that made the call."""
 
-    def __init__(self):
+    def __init__(self, *, sites: bool = False):
         super().__init__()
         self.by_op: collections.Counter = collections.Counter()
+        self.sites: collections.Counter = collections.Counter()
+        self._sites = sites
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         name = func.__name__.split(".")[0]
+        kind = None
         if name in _SYNCING:
-            self.by_op[name] += 1
+            kind = name
         elif name in ("index", "index_put", "index_put_") and any(
             torch.is_tensor(t) and t.dtype == torch.bool for t in (args[1] or ())
         ):
-            self.by_op["boolean index"] += 1
+            kind = "boolean index"
+        if kind is not None:
+            self.by_op[kind] += 1
+            if self._sites:
+                self.sites[_caller()] += 1
         return func(*args, **(kwargs or {}))
 
     @property
     def total(self) -> int:
         return sum(self.by_op.values())
+
+
+def _caller() -> str:
+    """The innermost riskmm source line on the stack (outside this module)."""
+    for frame in reversed(traceback.extract_stack()):
+        path = frame.filename.replace("\\", "/")
+        if "/riskmm/" in path and not path.endswith("engine/syncs.py"):
+            return f"{path.rsplit('/riskmm/', 1)[1]}:{frame.lineno}"
+    return "?"
+
+
+__all__ = ["CountSyncs"]
