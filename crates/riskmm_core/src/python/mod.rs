@@ -78,6 +78,17 @@ fn c_slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     }
 }
 
+/// The array's data in row-major order: borrowed where it is C-contiguous (read in place, for
+/// the ops that keep the GIL instead of copying), else a copy.
+fn row_major<'a, T: numpy::Element + Copy, D: numpy::ndarray::Dimension>(
+    a: &'a numpy::PyReadonlyArray<'_, T, D>,
+) -> std::borrow::Cow<'a, [T]> {
+    match c_slice(a) {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(owned(a)),
+    }
+}
+
 /// A result buffer that does not match its shape. Cannot happen (the core sizes its outputs),
 /// but is reported through the error enum like everything else rather than unwrapped.
 fn shape_err(arg: &'static str, e: impl std::fmt::Display) -> PyErr {

@@ -6,7 +6,7 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2};
 use pyo3::prelude::*;
 
 use super::pool::pool;
-use super::shape_err;
+use super::{row_major, shape_err};
 use crate::error::Error;
 use crate::points::{self, Crop, Move, POINT_COLS};
 
@@ -102,24 +102,10 @@ fn move_and_crop<'py>(
     // The points are read in place, with the GIL held (as the dynamic voxeliser's first pass,
     // `voxel::dynamic_cells`): the op reads each point twice and writes it once, and a copy made
     // to release the GIL (the other ops' rule, `super`) doubled the sample builder's LiDAR stage
-    // (fresh pages for every cloud), measured 28 ms a sample against 15.5 ms. Non-contiguous
-    // clouds are copied first, in row-major order (`as_slice` alone would also take a
-    // Fortran-ordered array, in its memory order).
-    let copies: Vec<Option<Vec<f32>>> = arrays
-        .iter()
-        .map(|c| {
-            let direct = c.is_c_contiguous() && c.as_slice().is_ok();
-            (!direct).then(|| c.as_array().iter().copied().collect())
-        })
-        .collect();
-    let slices: Vec<&[f32]> = arrays
-        .iter()
-        .zip(&copies)
-        .map(|(c, copy)| match copy {
-            Some(v) => v.as_slice(),
-            None => c.as_slice().unwrap_or(&[]),
-        })
-        .collect();
+    // (fresh pages for every cloud), measured 28 ms a sample against 15.5 ms. Clouds that are
+    // not C-contiguous are copied first, in row-major order (`super::row_major`).
+    let data: Vec<_> = arrays.iter().map(row_major).collect();
+    let slices: Vec<&[f32]> = data.iter().map(|d| d.as_ref()).collect();
     let out = pool(py)?.install(|| points::move_and_crop(&slices, &mvs, &cloud_ids, &crop))?;
     let k = out.len();
     let pts =

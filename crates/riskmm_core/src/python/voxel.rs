@@ -9,7 +9,7 @@ use numpy::{
 use pyo3::prelude::*;
 
 use super::pool::{detached, pool};
-use super::{c_slice, owned, shape_err};
+use super::{owned, row_major, shape_err};
 use crate::error::Error;
 use crate::voxel::dynamic::{self as dynvox, DynamicVoxels};
 use crate::voxel::{self, VoxelConfig, Voxels};
@@ -132,18 +132,8 @@ fn dynamic_cells(
     f: usize,
     cfg: &VoxelConfig,
 ) -> PyResult<dynvox::PointCells> {
-    let copies: Vec<Option<Vec<f32>>> = clouds
-        .iter()
-        .map(|c| c_slice(c).is_none().then(|| owned(c)))
-        .collect();
-    let slices: Vec<&[f32]> = clouds
-        .iter()
-        .zip(&copies)
-        .map(|(c, copy)| match copy {
-            Some(v) => v.as_slice(),
-            None => c_slice(c).unwrap_or(&[]),
-        })
-        .collect();
+    let data: Vec<_> = clouds.iter().map(row_major).collect();
+    let slices: Vec<&[f32]> = data.iter().map(|d| d.as_ref()).collect();
     Ok(pool(py)?.install(|| dynvox::point_cells(&slices, f, cfg))?)
 }
 
