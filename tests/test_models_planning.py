@@ -150,7 +150,7 @@ def test_untrained_planner_is_close_to_constant_velocity():
     assert bool((out["status"] == 0).all())
     cv = constant_velocity_plan(batch["veh_speed"][m])
     # toy speeds are <= 8 m/s: the nearly free cost moves the 3 s plan by centimetres.
-    assert float((out["plan"] - cv).abs().max()) < 0.2
+    assert float((out["plan"] - cv).abs().max().detach()) < 0.2
     torch.testing.assert_close(out["X"][:, 0, 1], batch["veh_speed"][m])
 
 
