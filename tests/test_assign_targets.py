@@ -5,6 +5,7 @@ off the grid and samples without boxes."""
 
 import math
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -12,6 +13,7 @@ from hypothesis import strategies as st
 from riskmm.config import ModelConfig, load_config
 from riskmm.data import toy_batch
 from riskmm.data.raster import BevGrid
+from riskmm.errors import NonFiniteError
 from riskmm.models.anchors import bev, direction_target, encode_boxes, make_anchors
 from riskmm.models.detection_head import DetectionHead, DetectionTargets, assign_targets
 from riskmm.ops.geometry import box_iou_bev
@@ -162,7 +164,7 @@ def test_empty_inputs():
 
 
 def test_host_syncs_do_not_grow_with_samples_or_boxes():
-    """The count of syncing calls (tests/_syncs.py) is the same for 1 sample with 2 boxes and 4
+    """The count of syncing calls (riskmm.engine.syncs) is the same for 1 sample with 2 boxes and 4
     samples with 12 boxes each; the per-box reference's grows with both."""
     from riskmm.engine.syncs import CountSyncs
 
@@ -179,3 +181,44 @@ def test_host_syncs_do_not_grow_with_samples_or_boxes():
             out.append(c.total)
     assert counts[0] == counts[1] <= 12, counts
     assert ref[1] > 3 * ref[0], ref
+
+
+def test_far_boxes_are_not_culled_by_rounding():
+    """The bounding-circle cull is computed in float64: a pair 1e7 m out whose exact IoU is > 0
+    (a float32 gap would read +1 m) is still assigned, as by the reference."""
+    anchors = torch.tensor([[10000002.0, 3162.32568359375, -1.0, 3.9, 1.6, 1.5, 2.777661102557713]])
+    cls = torch.zeros(1, dtype=torch.int64)
+    gt = torch.tensor([[[0.0, 0.0, -1.0, 2e7, 6324.5498046875, 1.5, 0.0]]])
+    classes = torch.zeros(1, 1, dtype=torch.int64)
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    assert box_iou_bev(bev(anchors), bev(gt[0])).item() > 0
+    got = assign_targets(anchors, cls, gt, classes, mask, 0.6, 0.45, None)
+    assert_same(got, reference_assign(anchors, cls, gt, classes, mask, 0.6, 0.45, None))
+    assert got.labels.tolist() == [[1]] and got.gt_index.tolist() == [[0]]
+
+
+@pytest.mark.parametrize("use_grid", [False, True])
+@pytest.mark.parametrize(
+    "column, value, error, match",
+    [
+        (0, math.nan, NonFiniteError, "non-finite"),
+        (1, math.inf, NonFiniteError, "non-finite"),
+        (4, math.nan, NonFiniteError, "non-finite"),
+        (6, -math.inf, NonFiniteError, "non-finite"),
+        (3, -1.0, ValueError, "negative length or width"),
+    ],
+)
+def test_bad_real_boxes_raise_naming_gt_boxes(use_grid, column, value, error, match):
+    anchors, cls = _setup(GRID)
+    car = [-1.0, 3.9, 1.6, 1.5, 0.0]
+    gt = torch.tensor([[[0.5, 0.5, *car], [2.5, 1.5, *car]]])
+    classes = torch.zeros(1, 2, dtype=torch.int64)
+    mask = torch.tensor([[True, False]])
+    grid = GRID if use_grid else None
+    padded = gt.clone()
+    padded[0, 1, column] = value  # a padding row may hold anything
+    ok = assign_targets(anchors, cls, padded, classes, mask, 0.6, 0.45, grid)
+    assert_same(ok, reference_assign(anchors, cls, padded, classes, mask, 0.6, 0.45, grid))
+    gt[0, 0, column] = value
+    with pytest.raises(error, match=f"gt_boxes: .*{match}"):
+        assign_targets(anchors, cls, gt, classes, mask, 0.6, 0.45, grid)

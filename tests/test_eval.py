@@ -3,6 +3,7 @@ the one-line exit 2 for missing, truncated, corrupt and foreign checkpoints (sta
 tests/_standin.py; the real model's run is the demo test)."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -182,7 +183,7 @@ def test_eval_metrics_do_not_depend_on_the_batch_size(data):
     src = SampleSource(V2XSampleDataset(data, "test", cfg.data), in_memory=True)
     runs = {bs: evaluate(model, src, cfg, n_boot=50, batch_size=bs) for bs in (1, 4, 6)}
     assert len(src) == 6 and runs[1]["meta"]["planning_scenarios"] > 0
-    assert all(runs[1]["metrics"][k] == runs[1]["metrics"][k] for k in ("ade", "cr", "epa"))
+    assert all(math.isfinite(runs[1]["metrics"][k]) for k in ("ade", "cr", "epa"))
     tol = dict(rel=1e-5, abs=1e-6, nan_ok=True)
     for bs in (4, 6):
         assert runs[bs]["meta"]["batch_size"] == bs

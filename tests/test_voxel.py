@@ -720,7 +720,8 @@ def test_batch_twins_take_one_pass_over_all_clouds(monkeypatch):
     c, pv = ops.voxel._dynamic_batch_torch(clouds_, VS, PR)
     v, bc, n = ops.voxel._batch_torch(clouds_, VS, PR, 4, 50)
     assert len(calls) == 2
-    assert torch.equal(c, ops.voxelize_dynamic_batch(clouds_, voxel_size=VS, pc_range=PR)[0])
+    rc, rpv = ops.voxelize_dynamic_batch(clouds_, voxel_size=VS, pc_range=PR)
+    assert torch.equal(c, rc) and torch.equal(pv, rpv)
     got = ops.voxelize_batch(clouds_, voxel_size=VS, pc_range=PR, max_points=4, max_voxels=50)
     assert all(torch.equal(a, b) for a, b in zip((v, bc, n), got, strict=True))
 
@@ -761,3 +762,16 @@ def test_rust_core_reads_fortran_ordered_arrays_in_logical_order():
         _core.box_iou_bev(np.asfortranarray(boxes), boxes, False),
         _core.box_iou_bev(boxes, boxes, False),
     )
+
+
+def test_batch_twins_fall_back_where_cloud_and_cell_overflow_one_key():
+    """A grid the Rust op accepts (4e18 cells) and 4 clouds: (cloud, cell) does not fit one int64
+    key, so the twins go cloud by cloud, and still equal the Rust op."""
+    vs, pr = (1.0, 1.0, 1.0), (0.0, 0.0, 0.0, 1e9, 1e9, 4.0)
+    clouds_ = [torch.tensor([[0.5, 0.5, 0.5, 1.0], [7.5, 3.5, 2.5, 2.0]]) for _ in range(4)]
+    rc, rpv = ops.voxelize_dynamic_batch(clouds_, voxel_size=vs, pc_range=pr)
+    tc, tpv = ops.voxel._dynamic_batch_torch(clouds_, vs, pr)
+    assert torch.equal(rc, tc) and torch.equal(rpv, tpv)
+    got = ops.voxelize_batch(clouds_, voxel_size=vs, pc_range=pr, max_points=2, max_voxels=10)
+    twin = ops.voxel._batch_torch(clouds_, vs, pr, 2, 10)
+    assert all(torch.equal(a, b) for a, b in zip(got, twin, strict=True))

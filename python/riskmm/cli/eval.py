@@ -41,8 +41,9 @@ def add_parser(sub) -> None:
         type=int,
         default=8,
         metavar="N",
-        help="samples per forward (default 8; the metrics do not depend on it, latency_ms is the "
-        "batch's time over its size: --batch-size 1 for the per-frame latency)",
+        help="samples per forward (default 8; the metrics depend on it only through float "
+        "rounding, latency_ms is the batch's time over its size: --batch-size 1 for the "
+        "per-frame latency)",
     )
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if present)")
     p.add_argument("--no-progress", action="store_true")

@@ -166,7 +166,8 @@ def evaluate(
     so.
 
     ``batch_size``: samples per forward (> 1 is faster; ``latency_ms`` is then the batch's time
-    divided by its size; the metrics do not depend on it)."""
+    divided by its size; the metrics depend on it only through float rounding, as the batched
+    convolutions sum in another order: equal to 1e-5 relative in the tests)."""
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size: must be an int >= 1, got {batch_size!r}")
 

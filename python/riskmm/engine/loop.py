@@ -312,7 +312,8 @@ def train_step(
         report.new_tensor(float(stop_flag)),
     ]
     # One all-reduce (losses, MPC failures, stop flag), read on the host only after backward is
-    # queued: the step's one host sync is below.
+    # queued, with the gradient norm (below): the step's one read of its numbers (under torchrun
+    # the agreement above and the gradient flags add one each; fp16's scaler its own).
     report = all_reduce_sum(torch.cat([report, torch.stack(extra)]), dist)
 
     def loss_terms(values: list[float]) -> dict[str, float]:
@@ -337,8 +338,9 @@ def train_step(
         norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
     else:
         norm = report.new_zeros(())
-    # The host sync of the step: losses, failures, stop flag and gradient norm in one copy.
-    values = torch.cat([report, norm.detach().reshape(1).to(report)]).tolist()
+    # The host read of the step: losses, failures, stop flag and gradient norm in one copy (in
+    # float64: the norm keeps its precision, the float32 losses convert exactly).
+    values = torch.cat([report.double(), norm.detach().reshape(1).double()]).tolist()
     terms = loss_terms(values)
     grad_norm = values[-1]
     if not math.isfinite(grad_norm) and not scaler.enabled:  # an fp16 overflow is skipped
@@ -422,7 +424,7 @@ def validate(
             device=dist.device,
             n_boot=0,
             desc="validate",
-            batch_size=cfg.train.batch_size,  # the metrics do not depend on it; the speed does
+            batch_size=cfg.train.batch_size,  # faster; the metrics move only by float rounding
         )
     finally:
         set_rng_state(saved)

@@ -1,10 +1,12 @@
 """A CPU stand-in for CUDA's sync debug mode (``torch.cuda.set_sync_debug_mode``): counts the aten
 calls that make the host wait for the device when the tensors are on a GPU: data-dependent output
 sizes (``nonzero``, ``unique``, boolean indexing, ...) and scalar reads (``.item()``, ``int()``,
-``bool()``, ``float()`` of a tensor). ``.tolist()`` does not dispatch on the CPU, so it is not
-counted, and a scalar read of a tensor that lives on the CPU even under CUDA (AdamW's step counts)
-is; the count is for "does it grow with the input?" checks and before / after comparisons, not a
-GPU measurement (``benches/gpu.py`` makes that).
+``bool()``, ``float()`` of a tensor). Blind spots: ``.tolist()``, ``.numpy()`` and ``.cpu()`` of
+a CPU tensor do not dispatch (so device-to-host copies are not counted), and a scalar read of a
+tensor that lives on the CPU even under CUDA (AdamW's step counts) is counted; replacing
+``.item()`` calls by one ``.tolist()`` therefore lowers the count by more than the real syncs.
+The count is for "does it grow with the input?" checks and before / after comparisons, not a GPU
+measurement (``benches/gpu.py`` makes that).
 
     with CountSyncs(sites=True) as c:
         step()
@@ -30,7 +32,6 @@ _SYNCING = {
     "repeat_interleave",
     "bincount",
     "equal",
-    "is_nonzero",
 }
 
 

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from riskmm.config import ModelConfig
+from riskmm.errors import NonFiniteError
 from riskmm.grid import BevGrid
 from riskmm.models.anchors import (
     DIR_BINS,
@@ -50,7 +51,7 @@ from riskmm.ops.geometry import box_iou_bev, nms_bev
 SMOOTH_L1_BETA = 1.0 / 9.0
 CLS_PRIOR = 0.01  # initial anchor score (RetinaNet): keeps the early focal loss and NMS sane
 # Pairs whose bounding circles are further apart than this (m) skip the exact IoU (it is 0): a
-# margin far above float32 rounding at driving distances, so no overlapping pair is ever skipped.
+# margin far above the float64 rounding of the gap, so no overlapping pair is ever skipped.
 _CIRCLE_MARGIN = 0.05
 
 
@@ -95,7 +96,11 @@ def assign_targets(
     anchors of every sample, one aligned IoU call over each candidate × its sample's GT boxes,
     and the per-anchor and per-GT maxima on a ``[B, M_max, G]`` table padded with -1 (below any
     IoU, so padding never wins a maximum; pairs whose bounding circles do not meet hold IoU 0). A
-    constant number of host syncs, whatever the number of samples or boxes."""
+    constant number of host syncs, whatever the number of samples or boxes.
+
+    Raises :class:`riskmm.errors.NonFiniteError` (a ValueError) for a real box (``gt_mask``) with
+    a non-finite x, y, length, width or yaw, ValueError for a negative length or width, both
+    naming ``gt_boxes``; padding rows are never read."""
     b_n, n = gt_boxes.shape[0], anchors.shape[0]
     dev, dtype = anchors.device, anchors.dtype
     labels = torch.zeros(b_n, n, dtype=torch.int64, device=dev)
@@ -109,6 +114,7 @@ def assign_targets(
     valid = gt_mask.to(dev).bool()  # [B, G]
     gt = gt_boxes.to(dev, dtype)  # [B, G, 7]
     gt_cls = gt_classes.to(dev)
+    _check_real_boxes(gt, valid)
     # Candidates [B, N]: (sample, anchor) pairs to test, in flat anchor order per sample.
     cand_b, cand_a = _candidates(anchors, gt, valid, grid).nonzero(as_tuple=True)
     k = cand_b.numel()
@@ -118,11 +124,13 @@ def assign_targets(
     slot = torch.arange(k, device=dev) - (torch.cumsum(per_sample, 0) - per_sample)[cand_b]
     m_max = int(per_sample.max())
     # One aligned IoU call over the pairs (candidate, real GT box of its sample) whose bounding
-    # circles meet (with a margin); the other pairs cannot overlap: IoU 0.
-    radius = 0.5 * torch.hypot(anchors[:, 3], anchors[:, 4])
-    gt_radius = 0.5 * torch.hypot(gt[..., 3], gt[..., 4])  # [B, G]
+    # circles meet (with a margin; in float64, so the margin dwarfs the rounding at any
+    # coordinate below ~1e12 m); the other pairs cannot overlap: IoU 0.
+    a64, g64 = anchors.to(torch.float64), gt.to(torch.float64)
+    radius = 0.5 * torch.hypot(a64[:, 3], a64[:, 4])
+    gt_radius = 0.5 * torch.hypot(g64[..., 3], g64[..., 4])  # [B, G]
     gap = torch.hypot(
-        anchors[cand_a, None, 0] - gt[cand_b, :, 0], anchors[cand_a, None, 1] - gt[cand_b, :, 1]
+        a64[cand_a, None, 0] - g64[cand_b, :, 0], a64[cand_a, None, 1] - g64[cand_b, :, 1]
     ) - (radius[cand_a, None] + gt_radius[cand_b])  # [K, G]
     meet = valid[cand_b] & (gap <= _CIRCLE_MARGIN)
     pair_k, pair_g = meet.nonzero(as_tuple=True)
@@ -150,6 +158,24 @@ def assign_targets(
     box[qb, qa] = encode_boxes(matched, anchors[qa])
     direction[qb, qa] = direction_target(matched[:, 6])
     return out
+
+
+def _check_real_boxes(gt: torch.Tensor, valid: torch.Tensor) -> None:
+    """The real boxes (``valid``) of ``gt [B, G, 7]`` have finite x, y, length, width, yaw and
+    sizes >= 0 (padding rows may hold anything); one host read for both checks."""
+    b5 = bev(gt)
+    bad, negative = torch.stack(
+        [
+            ((~torch.isfinite(b5)).any(-1) & valid).any(),
+            ((b5[..., 2:4] < 0).any(-1) & valid).any(),
+        ]
+    ).tolist()
+    if bad:
+        raise NonFiniteError(
+            "gt_boxes: a real box (gt_mask) has a non-finite x, y, length, width or yaw"
+        )
+    if negative:
+        raise ValueError("gt_boxes: a real box (gt_mask) has a negative length or width")
 
 
 def _candidates(

@@ -138,16 +138,35 @@ def voxelize_batch(
 
 
 def _batch_torch(pts, vs, pr, mp, mv) -> Voxels:
-    """The batch twin in one vectorised pass over all clouds (no per-cloud loop or sync)."""
+    """The batch twin: one vectorised pass over all clouds (no per-cloud loop; a constant number
+    of syncs), or cloud by cloud where (cloud, cell) does not fit one int64 key."""
+    if not _one_key(len(pts), vs, pr):
+        parts = [
+            voxelize_torch(p, voxel_size=vs, pc_range=pr, max_points=mp, max_voxels=mv) for p in pts
+        ]
+        coords = [
+            torch.cat([torch.full_like(c[:, :1], b), c], 1) for b, (_, c, _) in enumerate(parts)
+        ]
+        return (
+            torch.cat([v for v, _, _ in parts]),
+            torch.cat(coords),
+            torch.cat([n for _, _, n in parts]),
+        )
     cat, cloud = _packed(pts)
     return _voxelize_packed(cat, cloud, len(pts), vs, pr, mp, mv, batch=True)
 
 
+def _one_key(n_clouds: int, vs, pr) -> bool:
+    """Whether every (cloud, cell) pair of ``n_clouds`` clouds fits one int64 key."""
+    gx, gy, gz = grid_size(vs, pr)
+    return n_clouds * gx * gy * gz < 2**63  # Python ints: exact
+
+
 def _packed(pts: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The concatenated clouds and each point's cloud index (from the shapes: no sync)."""
-    dev = pts[0].device
-    sizes = torch.tensor([p.shape[0] for p in pts], dtype=torch.long)
-    cloud = torch.repeat_interleave(torch.arange(len(pts)), sizes).to(dev, non_blocking=True)
+    """The concatenated clouds and each point's cloud index (built on the host from the shapes,
+    then copied: no sync)."""
+    ids = np.repeat(np.arange(len(pts), dtype=np.int64), [p.shape[0] for p in pts])
+    cloud = torch.from_numpy(ids).to(pts[0].device, non_blocking=True)
     return torch.cat([p.detach() for p in pts]), cloud
 
 
@@ -388,7 +407,16 @@ def _check_clouds(clouds: object) -> list[torch.Tensor]:
 
 
 def _dynamic_batch_torch(pts, vs, pr) -> DynamicVoxels:
-    """The batch twin in one vectorised pass over all clouds (no per-cloud loop or sync)."""
+    """The batch twin: one vectorised pass over all clouds (no per-cloud loop; a constant number
+    of syncs), or cloud by cloud where (cloud, cell) does not fit one int64 key."""
+    if not _one_key(len(pts), vs, pr):
+        coords, pvs, m = [], [], 0
+        for b, p in enumerate(pts):
+            c, pv = voxelize_dynamic_torch(p, voxel_size=vs, pc_range=pr)
+            coords.append(torch.cat([torch.full_like(c[:, :1], b), c], dim=1))
+            pvs.append(torch.where(pv >= 0, pv + m, pv))
+            m += c.shape[0]
+        return torch.cat(coords), torch.cat(pvs)
     cat, cloud = _packed(pts)
     idx, vid, coords = _first_appearance(cat, vs, pr, cloud)
     point_voxel = torch.full((cat.shape[0],), -1, dtype=torch.int64, device=cat.device)
