@@ -339,8 +339,8 @@ def test_cnn_planner_shape_and_it_trains_through_the_planning_loss():
         loss["plan"].backward()
         opt.step()
         first = float(loss["plan"].detach()) if first is None else first
-    print(f"CNN planner: planning loss {first:.3f} -> {float(loss['plan']):.3f}")
-    assert float(loss["plan"]) < 0.5 * first, (first, float(loss["plan"]))
+    print(f"CNN planner: planning loss {first:.3f} -> {float(loss['plan'].detach()):.3f}")
+    assert float(loss["plan"].detach()) < 0.5 * first, first
 
 
 def test_modular_planner_slows_for_a_predicted_agent_ahead():
