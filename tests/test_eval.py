@@ -79,7 +79,7 @@ def test_eval_cli_writes_every_metric_and_the_references(data, checkpoint, tmp_p
     assert list(res["metrics"]) == list(METRICS)
     assert all(isinstance(res["metrics"][k], float) for k in METRICS)
     assert res["metrics"]["bits_per_frame"] >= 0 and res["metrics"]["latency_ms"] > 0
-    assert set(res["references"]) == {"constant_velocity", "gt_trajectory"}
+    assert set(res["references"]) == {"constant_velocity", "gt_trajectory", "route_cv"}
     assert res["meta"]["frames"] == 6 and res["meta"]["overrides"] == ["data.pos_noise_std=0.2"]
     table = capsys.readouterr().out
     assert "| model |" in table and "| constant_velocity |" in table and "ap@0.5" in table
@@ -94,6 +94,8 @@ def test_evaluate_on_toy_batches_gives_the_expected_numbers():
     assert m["ap@0.3"] == pytest.approx(1.0) and m["ap@0.5"] == pytest.approx(1.0)
     # Toy egos drive straight at a constant 6 m/s: constant velocity is exact.
     assert ref["constant_velocity"]["ade"] == pytest.approx(0.0, abs=1e-6)
+    # ... and so is route_cv: the toy routes are the straight line ahead
+    assert ref["route_cv"]["ade"] == pytest.approx(0.0, abs=1e-5)
     assert ref["gt_trajectory"]["ade"] == 0.0
     # One-sample toy batches have three agents: two senders of 1024 bits each.
     assert m["bits_per_frame"] == pytest.approx(2 * 1024)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from riskmm.batch import ego_rows, route_command
+from riskmm.batch import ego_rows
 from riskmm.config import ModelConfig, load_config
 from riskmm.data import toy_batch
 from riskmm.engine.evaluation import evaluate
@@ -82,20 +82,6 @@ def test_the_relinearised_planner_equals_the_plain_one_on_straight_driving():
     relin = MPCPlanner(ModelConfig(relinearize=True))(cost, speed, size)["plan"]
     torch.testing.assert_close(plain, constant_velocity_plan(speed), rtol=0, atol=1e-5)
     torch.testing.assert_close(relin, plain, rtol=0, atol=1e-6)
-
-
-def test_the_route_command_reads_the_side_of_the_last_valid_position():
-    fut = torch.zeros(4, 3, 3)
-    fut[0, :, 1] = torch.tensor([0.5, 1.5, 3.0])  # left
-    fut[1, :, 1] = torch.tensor([-1.0, -2.5, -9.0])  # right
-    fut[2, :, 1] = torch.tensor([-0.5, 0.5, 1.0])  # straight
-    fut[3, :, 1] = torch.tensor([3.0, -5.0, 9.0])  # last valid is step 0: left
-    valid = torch.ones(4, 3, dtype=torch.bool)
-    valid[3, 1:] = False
-    cmd = route_command(fut, valid)
-    assert cmd.argmax(-1).tolist() == [0, 2, 1, 0]
-    none = route_command(fut[:1], torch.zeros(1, 3, dtype=torch.bool))
-    assert none.argmax(-1).tolist() == [1]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
-"""The batch: its schema once (keys, dtypes, axes), the padded <-> packed helpers, the route
-command, and the check that a batch fits a model's grids.
+"""The batch: its schema once (keys, dtypes, axes), the padded <-> packed helpers and the check
+that a batch fits a model's grids.
 
 A sample is a dict of tensors (``riskmm.data.V2XSampleDataset``); :func:`riskmm.data.collate`
 batches B of them. Axes: ``A`` agents, ``T_h`` history frames, ``G`` GT objects, ``V`` planner
@@ -56,6 +56,13 @@ SCHEMA: dict[str, tuple[str, str, str]] = {
     "veh_speed_valid": ("bool", "[V]", "pad:veh"),
     "veh_future": ("float32", "[V, F, 3] x, y, yaw in the vehicle's own frame at t", "pad:veh"),
     "veh_future_valid": ("bool", "[V, F]", "pad:veh"),
+    "veh_command": (
+        "float32",
+        "[V, 3] one-hot left, straight, right (riskmm.data.route)",
+        "pad:veh",
+    ),
+    "veh_route": ("float32", "[V, P, 3] x, y, yaw of its lane route, own frame", "pad:veh"),
+    "veh_route_on_lane": ("bool", "[V]", "pad:veh"),
     # map
     "map_polylines": ("float32", "[S, N_w, 8]", "cat"),
     "map_polyline_mask": ("bool", "[S, N_w]", "cat"),
@@ -107,35 +114,6 @@ def packed(batch: dict, key: str) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------------------------
-# route command (UniAD / VAD / ST-P3: left, straight, right)
-
-COMMANDS = ("left", "straight", "right")
-COMMAND_LATERAL = 2.0  # m: |y| of the last valid future position beyond this is a turn
-
-
-def route_command(veh_future: torch.Tensor, veh_future_valid: torch.Tensor) -> torch.Tensor:
-    """Each vehicle's route command as nuScenes planners derive it from the recorded future: the
-    lateral offset ``y`` of its last valid future position in its own frame; ``y > 2 m`` left,
-    ``y < -2 m`` right, else straight (also without any valid step). Only the side of the turn is
-    used, never the distance travelled, so the command says nothing about the speed profile.
-
-    ``veh_future [..., F, 3]``, ``veh_future_valid [..., F]`` -> ``[..., 3]`` one-hot float
-    (left, straight, right)."""
-    valid = veh_future_valid.bool()
-    f = valid.shape[-1]
-    steps = torch.arange(f, device=valid.device).expand_as(valid)
-    last = torch.where(valid, steps, torch.full_like(steps, -1)).amax(-1)  # [...], -1 if none
-    y = torch.gather(veh_future[..., 1], -1, last.clamp(min=0)[..., None])[..., 0]
-    y = torch.where(last >= 0, y, torch.zeros_like(y))
-    idx = torch.where(
-        y > COMMAND_LATERAL,
-        torch.zeros_like(last),
-        torch.where(y < -COMMAND_LATERAL, torch.full_like(last, 2), torch.ones_like(last)),
-    )
-    return torch.nn.functional.one_hot(idx, 3).to(veh_future.dtype)
-
-
-# ----------------------------------------------------------------------------------------------
 # does a batch fit a model?
 
 
@@ -170,15 +148,12 @@ def check_batch_fits(
 
 
 __all__ = [
-    "COMMANDS",
-    "COMMAND_LATERAL",
     "MASKS",
     "SCHEMA",
     "check_batch_fits",
     "ego_rows",
     "keys",
     "packed",
-    "route_command",
     "split_vehicles",
     "vehicle_counts",
     "vehicle_sample",

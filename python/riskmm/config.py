@@ -37,6 +37,7 @@ FUSION_KINDS = ("none", "fcooper", "v2xvit", "ffnet", "riskmm")
 PLANNER_KINDS = ("mpc", "cnn", "cnn_residual", "modular")
 RISK_FEATURES = ("residual", "attention")
 COST_PARAMS = ("absolute", "residual")
+PLAN_FRAMES = ("ego", "route")
 MPH = 0.44704  # m/s
 COMM_RANGE = 50.0  # metres (DESIGN §2)
 # Class groups of V2XPnP's obj_type (riskmm.data.class_of); gt_classes index into this.
@@ -222,7 +223,8 @@ class ModelConfig:
     collision_penalty: float = 0.0  # > 0: RiskMM* (safety-reinforced)
     # --- levers that make the planner read the risk map (issue 15; paper config: all off) ---
     # Every planner (MPC cost map, CNN baselines) also reads each vehicle's route command
-    # (left / straight / right, from its recorded future's end point: riskmm.batch.route_command)
+    # (left / straight / right, from the heading change over the next 40 m of its recorded path:
+    # the sample's veh_command, riskmm.data.route)
     # and its current speed.
     route_command: bool = False
     # F_r = LayerNorm(F_v + attention) ("residual", the paper) or LayerNorm(attention) alone
@@ -240,6 +242,13 @@ class ModelConfig:
     # state x_cv, so the untrained planner is constant velocity and learning acts on the offsets.
     cost_param: str = "absolute"
     cost_scale: float = 1.0
+    # The frame the MPC plans in: "ego" (the paper: s, l, φ in each vehicle's own frame at t, the
+    # dynamics linearised about driving straight on) or "route": s, l, φ along the vehicle's lane
+    # route (the sample's veh_route: the centre line its command selects, riskmm.data.route), so
+    # a turn is motion along s and the linearisation is about following the lane; the plan is
+    # mapped back to (x, y, yaw) (riskmm.frenet). With cost_param "residual" the untrained
+    # planner is then route_cv (current speed along the route).
+    plan_frame: str = "ego"
 
     def __post_init__(self):
         if self.fusion not in FUSION_KINDS:
@@ -256,6 +265,8 @@ class ModelConfig:
             )
         if self.cost_param not in COST_PARAMS:
             raise ValueError(f"cost_param: expected one of {COST_PARAMS}, got {self.cost_param!r}")
+        if self.plan_frame not in PLAN_FRAMES:
+            raise ValueError(f"plan_frame: expected one of {PLAN_FRAMES}, got {self.plan_frame!r}")
         _check_real("risk_supervision", self.risk_supervision, 0.0)
         _check_real("cost_scale", self.cost_scale, 0.0, strict=True)
         if self.share_dtype not in ("float16", "float32"):

@@ -14,6 +14,10 @@ import numpy as np
 RAW_DT = 0.1  # s between raw timestamps (10 Hz)
 KEY_FRAME_STEP = 5  # raw frames per key frame (2 Hz)
 KEY_DT = RAW_DT * KEY_FRAME_STEP  # s between key frames = the MPC / planning step (0.5 s)
+# A vehicle's lane route (sample key ``veh_route``, riskmm.data.route; riskmm.frenet): points every
+# ROUTE_SPACING m from its projection onto its lane, ROUTE_POINTS of them (0 .. 80 m).
+ROUTE_SPACING = 1.0
+ROUTE_POINTS = 81
 
 #: Columns of a 7-column box (x, y, z, l, w, h, yaw) that make its BEV box (x, y, l, w, yaw).
 BOX5_COLUMNS = (0, 1, 3, 4, 6)
@@ -40,4 +44,13 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
-__all__ = ["BOX5_COLUMNS", "KEY_DT", "KEY_FRAME_STEP", "RAW_DT", "box7_to_5", "wrap_angle"]
+__all__ = [
+    "BOX5_COLUMNS",
+    "KEY_DT",
+    "KEY_FRAME_STEP",
+    "RAW_DT",
+    "ROUTE_POINTS",
+    "ROUTE_SPACING",
+    "box7_to_5",
+    "wrap_angle",
+]

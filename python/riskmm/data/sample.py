@@ -38,10 +38,16 @@ are taken at ts, not at its delayed frame; the ego's own box removed; the ego's 
 Planner (the ego at index 0, then every GT vehicle / truck of ``gt_ids``, in that order):
     ``veh_ids [V]`` int64 (the ego's is its agent id), ``veh_is_ego [V]`` bool,
     ``veh_pose [V, 3]`` float32 (x, y, yaw at t, ego frame), ``veh_size [V, 2]`` (length, width),
-    ``veh_speed [V]`` (m/s along its heading at t, from the nearest earlier raw frame, else the
-    nearest later one within one key step; ``veh_speed_valid [V]`` bool), ``veh_future [V, F, 3]``
+    ``veh_speed [V]`` (m/s along its heading at t, the displacement from the previous key frame,
+    else to the next one; key frames only, so a scene stored with raw 10 Hz frames gives the
+    same inputs; ``veh_speed_valid [V]`` bool), ``veh_future [V, F, 3]``
     (x, y, yaw in the vehicle's own frame at t: x forward along its heading),
-    ``veh_future_valid [V, F]`` bool.
+    ``veh_future_valid [V, F]`` bool; ``veh_command [V, 3]`` float32 one-hot (left, straight,
+    right) from the heading change over the next 40 m of the vehicle's whole remaining recorded
+    path (``riskmm.data.route``: where it goes, never when), ``veh_route [V, P, 3]`` float32 the
+    lane-graph route that command selects (x, y, yaw every 1 m from its projection onto its lane,
+    own frame at t; P = 81) and ``veh_route_on_lane [V]`` bool (False: no lane matched, the route
+    is the straight line ahead).
 Map (``riskmm.data.raster``): ``map_polylines [S, N_w, 8]`` float32 (ego frame),
     ``map_polyline_mask [S, N_w]`` bool, ``map_cell_index [H_m, W_m, N_m]`` int64 into
     ``map_polylines`` (``-1`` none).
@@ -99,6 +105,13 @@ from riskmm.data.raster import (
     map_segments,
     occupancy_flow,
 )
+from riskmm.data.route import (
+    ROUTE_POINTS,
+    LaneGraph,
+    command_from_path,
+    one_hot,
+    route_in_frame,
+)
 from riskmm.data.transforms import (
     boxes_to_frame,
     invert,
@@ -145,9 +158,11 @@ def _sent_timestamp(frames: Mapping[int, Frame], t: int, delay_steps: int) -> in
     return next((s for s in range(latest, latest - KEY_FRAME_STEP, -1) if s in frames), None)
 
 
-# Raw-step offsets searched for a vehicle's speed at t, in order: the nearest earlier raw frame
-# first, then the nearest later one, within one key step.
-_SPEED_OFFSETS = (*range(-1, -KEY_FRAME_STEP - 1, -1), *range(1, KEY_FRAME_STEP + 1))
+# Raw-step offsets searched for a vehicle's speed at t, in order: the previous key frame, else
+# the next one. Key frames only, never the raw 10 Hz frames between them, so that a sample's
+# inputs are the same whether or not its scene was stored with raw frames (DESIGN §8: one
+# derivation in every split).
+_SPEED_OFFSETS = (-KEY_FRAME_STEP, KEY_FRAME_STEP)
 
 
 def _speed_neighbour(t: int, present: Callable[[int], bool]) -> int | None:
@@ -179,6 +194,30 @@ def load_scene_map(path: str | os.PathLike, n_waypoints: int, spacing: float) ->
     if len(_MAP_CACHE) > _MAP_CACHE_SIZE:
         _MAP_CACHE.popitem(last=False)
     return segs
+
+
+_LANE_CACHE: OrderedDict[tuple, LaneGraph] = OrderedDict()
+
+
+def load_lane_graph(path: str | os.PathLike | None) -> LaneGraph:
+    """A scenario's vector map as a :class:`riskmm.data.route.LaneGraph` (the routes of the
+    planner's vehicles), cached per process like :func:`load_scene_map`; None: an empty graph."""
+    if path is None:
+        return LaneGraph(None)
+    p = Path(os.fspath(path)).resolve()
+    try:
+        st = p.stat()
+        key: tuple = (os.fspath(p), st.st_size, st.st_mtime_ns)
+    except OSError:
+        key = (os.fspath(p), None, None)
+    if key in _LANE_CACHE:
+        _LANE_CACHE.move_to_end(key)
+        return _LANE_CACHE[key]
+    graph = LaneGraph(load_vector_map(path))
+    _LANE_CACHE[key] = graph
+    if len(_LANE_CACHE) > _MAP_CACHE_SIZE:
+        _LANE_CACHE.popitem(last=False)
+    return graph
 
 
 class _AgentFrames(Mapping):
@@ -239,6 +278,9 @@ class _Scene:
     scenario: Scenario
     frames: dict[int, _AgentFrames]  # (or plain dicts of frames)
     unions: dict[tuple, dict[int, Object]] = field(default_factory=dict)
+    # track id -> (key timestamps [K], world x, y, yaw [K, 3]) over every agent's labels, and each
+    # CAV's own LiDAR path under its agent id (``_tracks``; built on first use)
+    tracks: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
 
 
 class V2XSampleDataset(Dataset):
@@ -545,7 +587,8 @@ class V2XSampleDataset(Dataset):
 
     def _planner(self, scene: _Scene, agents: _Agents, gt: _GroundTruth, t: int) -> _Planner:
         """Stage 5: the ego and every GT vehicle / truck; pose at t (ego frame), size, speed from
-        the nearest raw frame (``_speed_neighbour``), future in its own frame at t."""
+        the neighbouring key frame (``_speed_neighbour``), future in its own frame at t, route
+        command and route."""
         cfg, ego = self.cfg, agents.ids[0]
         ego_frames = scene.frames[ego]
         now = gt.steps[0]
@@ -582,6 +625,25 @@ class V2XSampleDataset(Dataset):
         size = np.array(
             [gt.ego_size] + [(now[i].length, now[i].width) for i in ids[1:]], np.float64
         ).reshape(n_v, 2)
+        # Where each vehicle is going (riskmm.data.route): its command from its whole remaining
+        # recorded path (key frames only), and the lane-graph route that command selects.
+        tracks = self._tracks(scene)
+        lanes = self._lanes(scene)
+        commands = np.ones(n_v, np.int64)
+        routes = np.zeros((n_v, ROUTE_POINTS, 3))
+        on_lane = np.zeros(n_v, bool)
+        for vi in range(n_v):
+            if vi == 0:
+                ts_k = sorted(ts for ts in ego_frames if ts % KEY_FRAME_STEP == 0 and ts >= t)
+                path = np.array([_planar(ego_frames[ts].lidar_to_world) for ts in ts_k])
+            else:
+                ts_all, xyy = tracks[ids[vi]]
+                path = xyy[ts_all >= t]
+            if len(path) == 0:
+                path = poses[vi, :1]
+            commands[vi] = command_from_path(path[:, :2], path[:, 2])
+            route, on_lane[vi] = lanes.route(poses[vi, 0], int(commands[vi]))
+            routes[vi] = route_in_frame(route, poses[vi, 0])
         return _Planner(
             ids=ids,
             pose=to_local_xy_yaw(poses[:, 0], _planar(agents.ego_to_world)),
@@ -590,7 +652,45 @@ class V2XSampleDataset(Dataset):
             speed_valid=speed_valid,
             future=future,
             future_valid=valid[:, 1:],
+            command=one_hot(commands),
+            route=routes,
+            route_on_lane=on_lane,
         )
+
+    def _tracks(self, scene: _Scene) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Every labelled track of the scene over its key frames: track id -> (timestamps [K]
+        sorted, world (x, y, yaw) [K, 3]), from the union of every agent's labels (the agent with
+        the lowest id wins a tie). Key frames only, so raw frames change nothing."""
+        if scene.tracks is None:
+            rows: dict[int, dict[int, tuple[float, float, float]]] = {}
+            for aid in sorted(scene.frames):
+                af = scene.frames[aid]
+                for ts in af:
+                    if ts % KEY_FRAME_STEP:
+                        continue
+                    f = af.get(ts)
+                    if f is None:
+                        continue
+                    for tid, o in f.objects.items():
+                        rows.setdefault(tid, {}).setdefault(ts, (o.x, o.y, o.yaw))
+            scene.tracks = {
+                tid: (
+                    np.array(sorted(r), np.int64),
+                    np.array([r[ts] for ts in sorted(r)], np.float64).reshape(-1, 3),
+                )
+                for tid, r in rows.items()
+            }
+        return scene.tracks
+
+    def _lanes(self, scene: _Scene) -> LaneGraph:
+        """The scene's lane graph (routes), cached per process; an unreadable map gives an empty
+        graph under ``skip_bad`` (its warning comes from ``_map``), else raises."""
+        try:
+            return load_lane_graph(scene.scenario.map_path)
+        except DataError:
+            if not self.cfg.skip_bad:
+                raise
+            return LaneGraph(None)
 
     def _map_cells(self, si: int, agents: _Agents) -> _MapCells:
         """Stage 6: the map segments near the ego, in its frame, and the nearest ones per cell."""
@@ -673,7 +773,8 @@ class _Rasters:
 @dataclass
 class _Planner:
     """Stage 5 (V vehicles, ego first): ``pose [V, 3]`` (ego frame), ``size [V, 2]``, ``speed
-    [V]``, ``speed_valid [V]``, ``future [V, F, 3]`` (own frame at t), ``future_valid [V, F]``."""
+    [V]``, ``speed_valid [V]``, ``future [V, F, 3]`` (own frame at t), ``future_valid [V, F]``,
+    ``command [V, 3]`` one-hot, ``route [V, P, 3]`` (own frame), ``route_on_lane [V]``."""
 
     ids: list[int]
     pose: np.ndarray
@@ -682,6 +783,9 @@ class _Planner:
     speed_valid: np.ndarray
     future: np.ndarray
     future_valid: np.ndarray
+    command: np.ndarray
+    route: np.ndarray
+    route_on_lane: np.ndarray
 
 
 @dataclass
@@ -748,6 +852,9 @@ def _as_tensors(meta, agents, lidar, gt, rasters, planner, map_cells) -> dict:
         "veh_speed_valid": b(planner.speed_valid),
         "veh_future": f32(planner.future),
         "veh_future_valid": b(planner.future_valid),
+        "veh_command": f32(planner.command),
+        "veh_route": f32(planner.route),
+        "veh_route_on_lane": b(planner.route_on_lane),
         "map_polylines": torch.from_numpy(map_cells.polylines),
         "map_polyline_mask": torch.from_numpy(map_cells.mask),
         "map_cell_index": torch.from_numpy(map_cells.cell_index),

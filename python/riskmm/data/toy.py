@@ -20,6 +20,8 @@ Batch keys (B samples, A agents padded, T_h history frames, G GT boxes, V vehicl
     occupancy [B, 7, H, W], flow [B, 6, H, W, 2],
     veh_ids [B, V], veh_is_ego [B, V], veh_pose [B, V, 3], veh_size [B, V, 2], veh_speed [B, V],
     veh_speed_valid [B, V], veh_future [B, V, 6, 3], veh_future_valid [B, V, 6], veh_mask [B, V],
+    veh_command [B, V, 3] (all "straight"), veh_route [B, V, 81, 3] (the line ahead),
+    veh_route_on_lane [B, V],
     and the meta lists index, scenario, split, ego_id, timestamp.
 """
 
@@ -32,6 +34,7 @@ import torch
 
 from riskmm.config import SampleConfig
 from riskmm.data.raster import N_A, occupancy_flow
+from riskmm.data.route import ROUTE_POINTS, ROUTE_SPACING
 from riskmm.data.transforms import invert, se2
 
 
@@ -91,7 +94,12 @@ def toy_batch(
         "veh_size": np.zeros((b_n, v_n, 2), f32),
         "veh_speed": np.zeros((b_n, v_n), f32),
         "veh_future": np.zeros((b_n, v_n, tf, 3), f32),
+        "veh_command": np.zeros((b_n, v_n, 3), f32),
+        "veh_route": np.zeros((b_n, v_n, ROUTE_POINTS, 3), f32),
     }
+    # every toy vehicle drives straight on: command "straight", route the line ahead (own frame)
+    veh["veh_command"][..., 1] = 1.0
+    veh["veh_route"][..., 0] = ROUTE_SPACING * np.arange(ROUTE_POINTS)
     points, point_cloud = [], []
     polylines, cells, n_poly = [], [], 0
     for b in range(b_n):
@@ -206,6 +214,7 @@ def toy_batch(
         veh_is_ego=torch.arange(v_n).repeat(b_n, 1) == 0,
         veh_speed_valid=torch.ones(b_n, v_n, dtype=torch.bool),
         veh_future_valid=torch.ones(b_n, v_n, tf, dtype=torch.bool),
+        veh_route_on_lane=torch.ones(b_n, v_n, dtype=torch.bool),
         veh_mask=torch.ones(b_n, v_n, dtype=torch.bool),
         **{k: t(v) for k, v in veh.items()},
     )

@@ -27,10 +27,12 @@ into :class:`riskmm.metrics.MetricAccumulator`:
 
 References, computed in the same pass with the same accumulator code: ``constant_velocity``
 (each vehicle keeps its current speed and heading, i.e. the ego drives straight on at
-``veh_speed``: ADE, CR, box-collision rate) and ``gt_trajectory`` (CR and box-collision rate of
-the GT ego future).
+``veh_speed``: ADE, CR, box-collision rate), ``route_cv`` (the ego keeps its current speed along
+the centre line of the lane its route command selects, ``veh_route``: "know the route, keep the
+speed", no learning) and ``gt_trajectory`` (CR and box-collision rate of the GT ego future).
 
-JSON: ``{"metrics": {...}, "references": {"constant_velocity": {...}, "gt_trajectory": {...}},
+JSON: ``{"metrics": {...}, "references": {"constant_velocity": {...}, "route_cv": {...},
+"gt_trajectory": {...}},
 "meta": {...}, "ci95": {metric: [lo, hi]}, "references_ci95": {...}}``, where ``metrics`` holds
 the twelve DESIGN §7 keys (and ``risk_lift`` / ``risk_entropy`` for a model with a risk map); a
 metric with no data (e.g. no GT box in the split) is ``null``. Intervals: 95 % bootstrap over the
@@ -62,7 +64,8 @@ from riskmm.engine.checkpoint import perception_fingerprint
 from riskmm.engine.distributed import to_device
 from riskmm.engine.runlog import mpc_failure_count
 from riskmm.engine.source import SampleSource
-from riskmm.frames import KEY_DT, box7_to_5
+from riskmm.frames import KEY_DT, ROUTE_SPACING, box7_to_5
+from riskmm.frenet import path_pose
 from riskmm.metrics.bootstrap import N_BOOT, bootstrap, ci95
 
 #: The metrics of DESIGN §7, in table order.
@@ -115,6 +118,15 @@ def _gt_agents(batch: dict, b: int):
     valid = np.concatenate([np.ones((len(boxes), 1), bool), valid], 1)
     poses[~valid] = 0.0  # invalid steps may hold padding; they are masked anyway
     return poses, boxes[:, 3:5].astype(np.float64), valid
+
+
+def route_cv_plan(route, speed: float, steps: int) -> np.ndarray:
+    """The ``route_cv`` reference (DESIGN §8): ``steps`` poses ``[steps, 3]`` (x, y, yaw, the
+    vehicle's own frame) of keeping the current ``speed`` along its lane route ``route [P, 3]``
+    (``veh_route``: the centre line its command selects), every ``KEY_DT`` s."""
+    r = torch.as_tensor(route, dtype=torch.float64).cpu()[None]
+    s = speed * _DT * torch.arange(1, steps + 1, dtype=torch.float64)[None]
+    return path_pose(r, s, ROUTE_SPACING)[0].numpy()
 
 
 def _new_accumulator(cfg: Config):
@@ -205,20 +217,23 @@ def _evaluate(
             )
     acc_all = _new_accumulator(cfg)
     cv_all = _new_accumulator(cfg)
-    scenes: dict[str, tuple] = {}  # scenario -> (model's, constant velocity's) accumulators
+    rcv_all = _new_accumulator(cfg)
+    # scenario -> (model's, constant velocity's, route_cv's) accumulators
+    scenes: dict[str, tuple] = {}
     bits, latency = [], []
     mpc_failures = 0.0
     starts = range(0, len(source), batch_size)
     for start in tqdm(starts, desc=desc, unit="batch", disable=not progress):
         idx = list(range(start, min(start + batch_size, len(source))))
         batch = to_device(source.batch(idx), device)
-        accs, cvs = [], []  # per sample: the split's accumulator and its scene's
+        accs, cvs, rcvs = [], [], []  # per sample: the split's accumulator and its scene's
         for b in range(len(idx)):
             scene = str(batch["scenario"][b])
             if scene not in scenes:
-                scenes[scene] = (_new_accumulator(cfg), _new_accumulator(cfg))
+                scenes[scene] = tuple(_new_accumulator(cfg) for _ in range(3))
             accs.append(_Tee(acc_all, scenes[scene][0]))
             cvs.append(_Tee(cv_all, scenes[scene][1]))
+            rcvs.append(_Tee(rcv_all, scenes[scene][2]))
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
@@ -277,6 +292,9 @@ def _evaluate(
             inputs = (size, agents[None], agent_size[None], valid[None])
             accs[b].add_planning(planned, gt_plan, *inputs)
             cvs[b].add_planning(const, gt_plan, *inputs)
+            if "veh_route" in batch:
+                rcv = route_cv_plan(batch["veh_route"][b, ego_v], speed, steps - 1)
+                rcvs[b].add_planning(np.concatenate([zero, rcv[None]], 1), gt_plan, *inputs)
 
         if outputs.get("risk_map") is not None and risk_map is not None:
             cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres)[rows]
@@ -296,6 +314,7 @@ def _evaluate(
 
     m = acc_all.compute()
     c = cv_all.compute()
+    rc = rcv_all.compute()
     lat = latency[1:] if len(latency) > 1 else latency
     metrics = {
         "ap@0.3": m["ap@0.3"],
@@ -317,6 +336,11 @@ def _evaluate(
     refs = {
         "constant_velocity": {"ade": c["ade"], "cr": c["cr"], "box_collision_rate": c["box_cr"]},
         "gt_trajectory": {"ade": 0.0, "cr": m["cr_gt"], "box_collision_rate": m["box_cr_gt"]},
+        "route_cv": {
+            "ade": rc.get("ade", float("nan")),
+            "cr": rc.get("cr", float("nan")),
+            "box_collision_rate": rc.get("box_cr", float("nan")),
+        },
     }
     out = {
         "metrics": metrics,
@@ -339,18 +363,22 @@ def _evaluate(
         names = [k for k in scenes]
         bm = bootstrap([scenes[k][0] for k in names], keys, n_boot, boot_seed)
         bc = bootstrap([scenes[k][1] for k in names], ("ade", "cr", "box_cr"), n_boot, boot_seed)
+        br = bootstrap([scenes[k][2] for k in names], ("ade", "cr", "box_cr"), n_boot, boot_seed)
         boot = {_METRIC_NAME.get(k, k): v for k, v in bm.items() if k not in ("cr_gt", "box_cr_gt")}
         boot_cv = {_METRIC_NAME.get(k, k): v for k, v in bc.items()}
+        boot_rcv = {_METRIC_NAME.get(k, k): v for k, v in br.items()}
         boot_gt = {"cr": bm["cr_gt"], "box_collision_rate": bm["box_cr_gt"]}
         out["ci95"] = {k: ci95(v) for k, v in boot.items()}
         out["references_ci95"] = {
             "constant_velocity": {k: ci95(v) for k, v in boot_cv.items()},
             "gt_trajectory": {k: ci95(v) for k, v in boot_gt.items()},
+            "route_cv": {k: ci95(v) for k, v in boot_rcv.items()},
         }
         out["bootstrap"] = {  # the resampled values, for paired comparisons (not JSON)
             "metrics": boot,
             "constant_velocity": boot_cv,
             "gt_trajectory": {"ade": np.zeros(n_boot), **boot_gt},
+            "route_cv": boot_rcv,
         }
     return out
 

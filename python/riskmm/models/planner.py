@@ -31,7 +31,8 @@ from torch import nn
 
 from riskmm.batch import packed, vehicle_sample
 from riskmm.frames import KEY_DT as DT  # s per control step
-from riskmm.frames import wrap_angle
+from riskmm.frames import ROUTE_SPACING, wrap_angle
+from riskmm.frenet import cartesian_to_frenet, frenet_to_cartesian
 from riskmm.models.islands import float32_island
 from riskmm.ops.mpc import STATUS_OK, mpc_solve
 
@@ -77,12 +78,18 @@ class MPCPlanner(nn.Module):
         cfg: a ``ModelConfig`` (``v_max``, ``u_min`` / ``u_max``, ``relinearize``).
 
     ``forward(cost: dict(Q [N, T, 4, 4], R [N, T, 2, 2], g [N, T, 4], h [N, T, 2]), speed [N]
-    (m/s), size [N, 2] (length, width, m)) -> dict(plan [N, T-1, 3], X [N, T, 4], U [N, T, 2],
-    status [N] uint8)``.
+    (m/s), size [N, 2] (length, width, m), route [N, P, 3] | None) -> dict(plan [N, T-1, 3],
+    X [N, T, 4], U [N, T, 2], status [N] uint8)``. With ``plan_frame = "route"`` the state's
+    (s, l, φ) are along ``route`` (each vehicle's ``veh_route``, own frame): X_0 = [s0, v0, l0, φ0]
+    is the vehicle's own pose in the route's coordinates, and the plan is X mapped back to the
+    own frame (``riskmm.frenet.frenet_to_cartesian``).
     """
 
     def __init__(self, cfg):
         super().__init__()
+        # "ego" (the paper) or "route": the frame the MPC's (s, l, φ) live in (config plan_frame;
+        # older configs without it: "ego")
+        self.frame = str(getattr(cfg, "plan_frame", "ego"))
         self.v_max = float(cfg.v_max)
         self.u_min = None if cfg.u_min is None else tuple(float(u) for u in cfg.u_min)
         self.u_max = None if cfg.u_max is None else tuple(float(u) for u in cfg.u_max)
@@ -112,7 +119,11 @@ class MPCPlanner(nn.Module):
 
     @float32_island  # ops.mpc_solve takes float32 / float64 (riskmm.models.islands)
     def forward(
-        self, cost: dict[str, torch.Tensor], speed: torch.Tensor, size: torch.Tensor
+        self,
+        cost: dict[str, torch.Tensor],
+        speed: torch.Tensor,
+        size: torch.Tensor,
+        route: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         q = cost["Q"]
         n, t = q.shape[:2]
@@ -120,6 +131,14 @@ class MPCPlanner(nn.Module):
         speed = speed.to(dtype)
         zero = torch.zeros_like(speed)
         x0 = torch.stack([zero, speed, zero, zero], -1)  # [N, 4]
+        if self.frame == "route":
+            if route is None:
+                raise ValueError("route: plan_frame 'route' needs each vehicle's veh_route")
+            route = route.to(dtype)
+            # the vehicle (its own frame's origin) in the route's coordinates: s0 ≈ 0 (the route
+            # starts at its projection), l0 its offset from the centre line, φ0 its heading error
+            s0, l0, phi0 = cartesian_to_frenet(route, torch.zeros_like(route[:, :1]), ROUTE_SPACING)
+            x0 = torch.stack([s0[:, 0], speed, l0[:, 0], phi0[:, 0]], -1)
         v_ref = speed[:, None].expand(n, t)
         wb = wheelbase_from_length(size[:, 0].to(dtype))
         if n == 0:
@@ -145,12 +164,16 @@ class MPCPlanner(nn.Module):
         bad = (status != STATUS_OK).to(x.device)
         if bool(bad.any()):
             s_cv = torch.cat([zero[:, None], constant_velocity_plan(speed, t - 1)[..., 0]], 1)
+            s_cv = s_cv + x0[:, :1]
             z_t = torch.zeros_like(s_cv)
             cv_x = torch.stack([s_cv, speed[:, None].expand(n, t), z_t, z_t], -1).detach()
             m = bad[:, None, None]
             x = torch.where(m, cv_x, x)
             u = torch.where(m, torch.zeros_like(u), u)
-        plan = x[:, 1:, [0, 2, 3]]
+        if self.frame == "route":  # (s, l, φ) along the route -> (x, y, yaw) in the own frame
+            plan = frenet_to_cartesian(route, x[:, 1:, 0], x[:, 1:, 2], x[:, 1:, 3], ROUTE_SPACING)
+        else:
+            plan = x[:, 1:, [0, 2, 3]]
         return {"plan": plan, "X": x, "U": u, "status": status}
 
 

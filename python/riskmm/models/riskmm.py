@@ -37,7 +37,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from riskmm.batch import check_batch_fits, route_command
+from riskmm.batch import check_batch_fits
 from riskmm.config import Config, ModelConfig, SampleConfig
 from riskmm.frames import KEY_DT
 from riskmm.grid import check_model_grids
@@ -204,7 +204,12 @@ class RiskMM(nn.Module):
             return None
         parts = [batch["veh_speed"][..., None] / 10.0]
         if self.config.route_command:
-            parts.append(route_command(batch["veh_future"], batch["veh_future_valid"]))
+            if "veh_command" not in batch:
+                raise ValueError(
+                    "batch: no veh_command (the route command, riskmm.data.route); build the "
+                    "samples with this riskmm"
+                )
+            parts.append(batch["veh_command"])
         return torch.cat([p.to(batch["veh_pose"].dtype) for p in parts], -1)
 
     PERCEPTION = (
@@ -326,7 +331,10 @@ class RiskMM(nn.Module):
             )
             extra = [t for t in (None if ctx is None else ctx[veh_mask], geom) if t is not None]
             cost = self.cost_map(f_r, torch.cat(extra, -1) if extra else None, speed[veh_mask])
-            planned = self.planner(cost, speed[veh_mask], size[veh_mask])
+            route = batch.get("veh_route") if self.planner.frame == "route" else None
+            planned = self.planner(
+                cost, speed[veh_mask], size[veh_mask], None if route is None else route[veh_mask]
+            )
             out.update(risk_map=w_r, cost=cost, plan=planned["plan"], plan_status=planned["status"])
         elif isinstance(self.planner, CNNPlanner):
             cmd = None if ctx is None else ctx[veh_mask][:, 1:]
