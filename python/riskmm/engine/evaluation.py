@@ -129,6 +129,48 @@ def route_cv_plan(route, speed: float, steps: int) -> np.ndarray:
     return path_pose(r, s, ROUTE_SPACING)[0].numpy()
 
 
+@torch.no_grad()
+def mean_ego_risk_map(
+    model: nn.Module,
+    source: SampleSource,
+    *,
+    device: torch.device | str = "cpu",
+    batch_size: int = 8,
+    features=None,
+) -> torch.Tensor:
+    """``[H·W]``: the model's ego risk map averaged over every sample of ``source`` (the train
+    split, for the reference map "the best map that ignores the scene", DESIGN §4 / §8).
+    ``features``: a filled ``riskmm.engine.loop.FeatureCache`` of a frozen perception over the
+    same source (then only the planning stage runs), else None."""
+    device = torch.device(device)
+    model.eval()
+    total, count = None, 0
+    for start in range(0, len(source), batch_size):
+        idx = list(range(start, min(start + batch_size, len(source))))
+        batch = to_device(source.batch(idx), device)
+        f = None if features is None else features.features(model, batch).to(device)
+        out = model(batch, stage=2) if f is None else model(batch, stage=2, features=f)
+        if out.get("risk_map") is None:
+            raise ValueError("model: has no risk map")
+        w = out["risk_map"][ego_rows(batch)].double().sum(0)
+        total = w if total is None else total + w
+        count += len(idx)
+    if total is None:
+        raise ValueError("source: no samples")
+    return (total / count).float().cpu()
+
+
+def gaussian_map(grid, ahead: float = 12.0, sigma: float = 12.0) -> torch.Tensor:
+    """``[H·W]``: a fixed isotropic Gaussian ``ahead`` m in front of the ego (σ ``sigma`` m),
+    normalised over the grid's cells: the reference map "look ahead" (DESIGN §4)."""
+    from riskmm.models.risk_map import cell_centres
+
+    c = cell_centres(grid, torch.float64)
+    d2 = (c[:, 0] - ahead).square() + c[:, 1].square()
+    w = torch.exp(-0.5 * d2 / sigma**2)
+    return (w / w.sum()).float()
+
+
 def _new_accumulator(cfg: Config):
     from riskmm.metrics import MetricAccumulator
 
@@ -163,6 +205,7 @@ def evaluate(
     risk_override: str | None = None,
     perception: dict | None = None,
     batch_size: int = 1,
+    reference_maps: dict[str, torch.Tensor] | None = None,
 ) -> dict:
     """Every metric (module docstring) of ``model`` on the samples of ``source``, with 95 %
     bootstrap intervals over the test scenes (``n_boot`` resamples, seed ``boot_seed``; 0
@@ -179,7 +222,14 @@ def evaluate(
 
     ``batch_size``: samples per forward (> 1 is faster; ``latency_ms`` is then the batch's time
     divided by its size; the metrics depend on it only through float rounding, as the batched
-    convolutions sum in another order: equal to 1e-5 relative in the tests)."""
+    convolutions sum in another order: equal to 1e-5 relative in the tests).
+
+    ``reference_maps``: name -> a fixed ego-frame map ``[H·W]`` (sums to 1; e.g. the mean learned
+    ego map over the train split, :func:`mean_ego_risk_map`, or :func:`gaussian_map`): the
+    ``risk_lift`` that map scores on the same samples' conflict cells, in ``result
+    ["reference_maps"][name]`` (with ``ci95``; its resamples under ``result["bootstrap"]
+    ["reference_maps"]``, paired with the model's) — what a map that ignores the scene gets
+    (DESIGN §4)."""
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size: must be an int >= 1, got {batch_size!r}")
 
@@ -193,7 +243,17 @@ def evaluate(
         risk_map.override = risk_override
     try:
         return _evaluate(
-            model, source, cfg, device, progress, desc, n_boot, boot_seed, perception, batch_size
+            model,
+            source,
+            cfg,
+            device,
+            progress,
+            desc,
+            n_boot,
+            boot_seed,
+            perception,
+            batch_size,
+            reference_maps or {},
         )
     finally:
         if risk_map is not None:
@@ -201,7 +261,7 @@ def evaluate(
 
 
 def _evaluate(
-    model, source, cfg, device, progress, desc, n_boot, boot_seed, perception, batch_size
+    model, source, cfg, device, progress, desc, n_boot, boot_seed, perception, batch_size, ref_maps
 ) -> dict:
     from tqdm import tqdm
 
@@ -220,6 +280,8 @@ def _evaluate(
     rcv_all = _new_accumulator(cfg)
     # scenario -> (model's, constant velocity's, route_cv's) accumulators
     scenes: dict[str, tuple] = {}
+    ref_all = {name: _new_accumulator(cfg) for name in ref_maps}
+    ref_scenes: dict[str, dict] = {name: {} for name in ref_maps}  # name -> scenario -> acc
     bits, latency = [], []
     mpc_failures = 0.0
     starts = range(0, len(source), batch_size)
@@ -302,6 +364,13 @@ def _evaluate(
             lifts, ents = risk_metrics.lift(w, cells).cpu(), risk_metrics.entropy(w).cpu()
             for b in range(len(idx)):
                 accs[b].add_risk(lifts[b : b + 1], ents[b : b + 1])
+            for name, ref in ref_maps.items():
+                r = ref.to(w.device, w.dtype).reshape(1, -1).expand_as(w)
+                r_lift, r_ent = risk_metrics.lift(r, cells).cpu(), risk_metrics.entropy(r).cpu()
+                for b in range(len(idx)):
+                    scene = str(batch["scenario"][b])
+                    acc = ref_scenes[name].setdefault(scene, _new_accumulator(cfg))
+                    _Tee(ref_all[name], acc).add_risk(r_lift[b : b + 1], r_ent[b : b + 1])
 
         if "bits" in outputs and cfg.model.fusion != "none":
             bt = _np(outputs["bits"]).astype(np.float64)
@@ -342,6 +411,11 @@ def _evaluate(
             "box_collision_rate": rc.get("box_cr", float("nan")),
         },
     }
+    if ref_maps:
+        out_refs = {}
+        for name in ref_maps:
+            r = ref_all[name].compute()
+            out_refs[name] = {"risk_lift": r["risk_lift"], "risk_entropy": r["risk_entropy"]}
     out = {
         "metrics": metrics,
         "references": refs,
@@ -356,6 +430,8 @@ def _evaluate(
             "bootstrap": {"resamples": n_boot, "seed": boot_seed, "unit": "test scene"},
         },
     }
+    if ref_maps:
+        out["reference_maps"] = out_refs
     if n_boot:
         # Per-scene accumulators, resampled (DESIGN §4 Intervals). bits / latency are not
         # resampled (a cost, not a result).
@@ -380,6 +456,15 @@ def _evaluate(
             "gt_trajectory": {"ade": np.zeros(n_boot), **boot_gt},
             "route_cv": boot_rcv,
         }
+        if ref_maps:
+            # the same scenes in the same order as the model's resamples (a scene without a
+            # conflict cell contributes an empty accumulator)
+            out["bootstrap"]["reference_maps"] = {}
+            for name in ref_maps:
+                accs_n = [ref_scenes[name].get(k) or _new_accumulator(cfg) for k in names]
+                br_n = bootstrap(accs_n, ("risk_lift",), n_boot, boot_seed)
+                out["bootstrap"]["reference_maps"][name] = br_n
+                out["reference_maps"][name]["ci95"] = {"risk_lift": ci95(br_n["risk_lift"])}
     return out
 
 
@@ -459,4 +544,14 @@ def sweep(
     return out
 
 
-__all__ = ["METRICS", "SWEEP_GRID", "SWEEP_LABELS", "SWEEP_METRICS", "evaluate", "sweep"]
+__all__ = [
+    "METRICS",
+    "SWEEP_GRID",
+    "SWEEP_LABELS",
+    "SWEEP_METRICS",
+    "evaluate",
+    "gaussian_map",
+    "mean_ego_risk_map",
+    "route_cv_plan",
+    "sweep",
+]

@@ -90,6 +90,30 @@ def vehicle_frame_offsets(centres: torch.Tensor, pose: torch.Tensor) -> torch.Te
     return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
+def carry_map(
+    risk_map: torch.Tensor, grid: BevGrid, veh_xy: torch.Tensor, veh_yaw: torch.Tensor
+) -> torch.Tensor:
+    """A fixed map ``[H, W]`` / ``[H·W]`` (ego frame of a vehicle at the origin heading +x)
+    carried to vehicles at ``veh_xy [B, V, 2]``, ``veh_yaw [B, V]`` (ego frame): ``[B, V, H·W]``,
+    each row the map read (bilinearly, zero outside the grid) at every cell centre expressed in
+    that vehicle's own frame, renormalised to sum to 1 (the map itself where a row's mass all
+    fell outside). For the ego (origin, yaw 0) the row is the map."""
+    h, w = grid.shape
+    m = risk_map.reshape(1, 1, h, w).to(veh_xy.dtype)
+    b, v = veh_xy.shape[:2]
+    centres = cell_centres(grid, veh_xy.dtype, veh_xy.device)
+    pose = torch.cat([veh_xy, veh_yaw[..., None].to(veh_xy.dtype)], -1).reshape(b * v, 3)
+    own = vehicle_frame_offsets(centres, pose)  # [B·V, H·W, 2]
+    u = (own[..., 0] - grid.x_min) / (grid.x_max - grid.x_min) * 2 - 1
+    t = (own[..., 1] - grid.y_min) / (grid.y_max - grid.y_min) * 2 - 1
+    loc = torch.stack([u, t], -1)[None]  # [1, B·V, H·W, 2]
+    out = nn.functional.grid_sample(m, loc, mode="bilinear", align_corners=False)[0, 0]
+    total = out.sum(-1, keepdim=True)
+    flat = m.reshape(1, h * w)
+    out = torch.where(total > 1e-12, out / total.clamp(min=1e-12), flat.expand_as(out))
+    return out.reshape(b, v, h * w)
+
+
 GEOMETRY_SCALE = 20.0  # m
 GEOMETRY_DIM = 5
 
@@ -120,9 +144,13 @@ class RiskMap(nn.Module):
     veh_yaw [B, V] | None, context [B, V, k] | None) -> (F_r [ΣV, C], W_r [ΣV, H·W],
     geometry [ΣV, 5] | None)``.
 
-    ``override = "uniform"`` (an attribute, for the ablation "does the plan depend on the map?")
-    replaces every head's weights by the uniform distribution over the cells, so F_r becomes what
-    the mean of the scene gives; None (default) is the learned map.
+    ``override`` (an attribute, for the ablations "does the plan depend on the map / read the
+    scene through it?"): None (default) is the learned map; ``"uniform"`` replaces every head's
+    weights by the uniform distribution over the cells, so F_r becomes what the mean of the scene
+    gives; a tensor ``[H, W]`` or ``[H·W]`` (a map in the ego frame of a vehicle at the origin
+    heading +x, e.g. the mean learned ego map over the train split) replaces every head's
+    weights of every vehicle by that map carried to the vehicle's pose (:func:`carry_map`): a map
+    that ignores the scene but sits where maps usually sit.
     """
 
     def __init__(
@@ -150,10 +178,11 @@ class RiskMap(nn.Module):
         self.context = nn.Linear(context, channels) if context else None
         self.register_buffer("centres", cell_centres(grid), persistent=False)  # [H·W, 2]
 
-    def _attend(self, queries, keys, values):
+    def _attend(self, queries, keys, values, fixed=None):
         """Multi-head attention with nn.MultiheadAttention's parameters, computed explicitly so
         the weights can be overridden: ``[B, V, C], [B, N, C], [B, N, C] -> out [B, V, C],
-        weights [B, V, N]`` (mean over heads)."""
+        weights [B, V, N]`` (mean over heads). ``fixed [B, V, N]``: every head's weights (the
+        override by a given map)."""
         b, v, c = queries.shape
         n, h = keys.shape[1], self.heads
         wq, wk, wv = self.attn.in_proj_weight.chunk(3)
@@ -161,12 +190,16 @@ class RiskMap(nn.Module):
         q = nn.functional.linear(queries, wq, bq).view(b, v, h, c // h).transpose(1, 2)
         k = nn.functional.linear(keys, wk, bk).view(b, n, h, c // h).transpose(1, 2)
         val = nn.functional.linear(values, wv, bv).view(b, n, h, c // h).transpose(1, 2)
-        if self.override == "uniform":
+        if fixed is not None:
+            w = fixed[:, None].to(q.dtype).expand(b, h, v, n)
+        elif self.override == "uniform":
             w = q.new_full((b, h, v, n), 1.0 / n)
         elif self.override is None:
             w = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(c // h), -1)  # [B, h, V, N]
         else:
-            raise ValueError(f"override: expected None or 'uniform', got {self.override!r}")
+            raise ValueError(
+                f"override: expected None, 'uniform' or a map tensor, got {self.override!r}"
+            )
         out = (w @ val).transpose(1, 2).reshape(b, v, c)
         return self.attn.out_proj(out), w.mean(1)
 
@@ -194,7 +227,12 @@ class RiskMap(nn.Module):
             if context is None:
                 raise ValueError("context: this risk map reads a per-vehicle context")
             queries = queries + self.context(context.to(feature.dtype))
-        out, weights = self._attend(queries, keys, cells)  # [B, V, C], [B, V, H·W]
+        fixed = None
+        if torch.is_tensor(self.override):
+            if veh_yaw is None:
+                raise ValueError("veh_yaw: a fixed risk map is carried to each vehicle's pose")
+            fixed = carry_map(self.override, self.grid, veh_xy, veh_yaw)
+        out, weights = self._attend(queries, keys, cells, fixed)  # [B, V, C], [B, V, H·W]
         f_r = self.norm(f_v + out) if self.feature == "residual" else self.norm(out)
         mask = veh_mask.bool()
         w_r = weights[mask]
@@ -212,6 +250,7 @@ __all__ = [
     "GEOMETRY_DIM",
     "PositionEmbedding",
     "RiskMap",
+    "carry_map",
     "cell_centres",
     "geometry_features",
     "sample_cells",
