@@ -43,7 +43,11 @@ from riskmm.batch import ego_rows  # noqa: E402
 from riskmm.config import apply_overrides  # noqa: E402
 from riskmm.data import V2XSampleDataset  # noqa: E402
 from riskmm.engine import SampleSource, evaluate, load_checkpoint, load_split, train  # noqa: E402
-from riskmm.engine.evaluation import gaussian_map, mean_ego_risk_map  # noqa: E402
+from riskmm.engine.evaluation import (  # noqa: E402
+    gaussian_map,
+    mean_ego_risk_map,
+    perception_outputs,
+)
 from riskmm.engine.loop import FeatureCache  # noqa: E402
 from riskmm.frames import KEY_DT, ROUTE_SPACING  # noqa: E402
 from riskmm.frenet import cartesian_to_frenet  # noqa: E402
@@ -81,10 +85,7 @@ def breakdown(model, source: SampleSource, perception: dict, risk_override=None)
             batch = source.batch(idx)
             key = tuple(zip(batch["scenario"], batch["ego_id"], batch["timestamp"], strict=True))
             if key not in perception:
-                p = model.scene_feature(batch)
-                p["det"] = model.detection_head(p["features"])
-                p["pred"] = model.prediction_head(p["features"])
-                perception[key] = p
+                perception[key] = perception_outputs(model, batch)
             out = model(batch, stage=2, features=perception[key])
             rows = ego_rows(batch)
             plan = out["plan"][rows].double()
@@ -226,16 +227,16 @@ def main() -> None:
             cfg = apply_overrides(
                 base,
                 [
-                    *variants[name],
-                    *args.extra,
                     *lr,
                     "train.steps_stage1=0",
                     f"train.steps_stage2={args.steps}",
                     f"train.batch_size={args.batch}",
+                    f"train.checkpoint_every={max(args.steps, 1)}",
+                    *variants[name],  # a variant may set steps, batch, lr
+                    *args.extra,
                     f"train.seed={seed}",
                     "train.freeze_perception=true",
                     "train.feature_cache=true",
-                    f"train.checkpoint_every={max(args.steps, 1)}",
                 ],
             )
             t0 = time.perf_counter()

@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from torch import nn
 
@@ -403,15 +403,15 @@ def _pair_batch(offset: float):
     }
 
 
-def test_collision_penalty_zero_when_far_and_growing_as_an_agent_approaches():
+def test_collision_penalty_zero_unless_cr_flags_and_growing_as_an_agent_approaches():
     plan = constant_velocity_plan(torch.tensor([5.0]))
-    # (Below SELF_RADIUS = 1 m the agent would be the vehicle itself: boxes that overlap at t.)
-    offsets = [20.0, 6.0, 3.6, 3.0, 2.5, 2.0, 1.5, 1.25, 1.05]
+    # Side by side at the same speed: CR flags only boxes that already overlap (1.8 m wide
+    # each: offsets below 1.8 m). (Below SELF_RADIUS = 1 m the agent would be the vehicle.)
+    offsets = [20.0, 6.0, 3.0, 2.0, 1.85, 1.75, 1.5, 1.25, 1.05]
     pens = [float(collision_penalty(plan, _pair_batch(o))) for o in offsets]
-    # A lane (3 m) apart or more: exactly nothing; closer: strictly growing.
-    assert pens[:4] == [0.0] * 4, pens
-    assert all(b > a for a, b in zip(pens[4:], pens[5:], strict=False)), pens
-    assert pens[4] > 0
+    assert pens[:5] == [0.0] * 5, pens
+    assert all(b > a for a, b in zip(pens[5:], pens[6:], strict=False)), pens
+    assert pens[5] > 0
     # The loss term: weighted by collision_penalty, absent when it is 0; it pushes the plan away.
     batch = _pair_batch(1.5)
     p = plan.clone().requires_grad_()
@@ -421,6 +421,73 @@ def test_collision_penalty_zero_when_far_and_growing_as_an_agent_approaches():
     terms["collision"].backward()
     assert float(p.grad[:, :, 1].sum()) > 0  # gradient descent moves y down, away from y = 1.5
     assert set(planning_loss(plan, batch, ModelConfig())) == {"plan"}
+
+
+def _one_agent_batch(agent_xy, agent_yaw, agent_v, agent_len):
+    """The ego (4.5 × 1.8 m) at the origin and one GT agent moving straight at ``agent_v`` m/s."""
+    t = 0.5 * torch.arange(0, 7, dtype=torch.float64)
+    c, s = math.cos(agent_yaw), math.sin(agent_yaw)
+    xy = torch.tensor(agent_xy, dtype=torch.float64) + agent_v * t[:, None] * torch.tensor([c, s])
+    return {
+        "veh_mask": torch.tensor([[True]]),
+        "veh_is_ego": torch.tensor([[True]]),
+        "veh_pose": torch.zeros(1, 1, 3),
+        "veh_size": torch.tensor([[[4.5, 1.8]]]),
+        "veh_future": torch.zeros(1, 1, 6, 3),
+        "veh_future_valid": torch.ones(1, 1, 6, dtype=torch.bool),
+        "gt_boxes": torch.tensor([[[*agent_xy, -1.0, agent_len, 1.8, 1.6, agent_yaw]]]).float(),
+        "gt_future": xy[1:].float()[None, None],
+        "gt_future_yaw": torch.full((1, 1, 6), agent_yaw),
+        "gt_future_valid": torch.ones(1, 1, 6, dtype=torch.bool),
+        "gt_mask": torch.tensor([[True]]),
+    }
+
+
+@given(
+    st.floats(2.0, 30.0),  # agent x (m)
+    st.floats(-6.0, 6.0),  # agent y (m)
+    st.floats(-math.pi, math.pi),  # agent heading
+    st.floats(0.0, 10.0),  # agent speed
+    st.floats(0.0, 12.0),  # ego speed
+    st.floats(-0.15, 0.15),  # ego lateral drift per step (m)
+    st.floats(3.5, 9.0),  # agent length
+)
+@settings(max_examples=120, deadline=None)
+@example(12.0, 0.0, 0.0, 0.0, 10.0, 0.0, 4.5)  # a stopped car ahead: flagged
+@example(12.0, 4.0, 0.0, 0.0, 10.0, 0.0, 4.5)  # the same one lane over (4 m): not flagged
+@example(25.0, 0.0, math.pi, 8.0, 8.0, 0.0, 4.5)  # head-on: flagged
+def test_collision_penalty_changes_the_gradient_exactly_of_plans_cr_flags(
+    ax, ay, ayaw, av, ev, drift, alen
+):
+    from riskmm.metrics.planning import collision_flags
+
+    batch = _one_agent_batch((ax, ay), ayaw, av, alen)
+    plan = constant_velocity_plan(torch.tensor([ev]))
+    plan[0, :, 1] = drift * torch.arange(1, 7)
+    plan = plan.requires_grad_()
+    pen = collision_penalty(plan, batch)
+    pen.backward()
+    ego = torch.cat([torch.zeros(1, 1, 3), plan.detach()], 1).double()
+    agents = torch.cat(
+        [
+            batch["gt_boxes"][:, :, None, [0, 1, 6]],
+            torch.cat([batch["gt_future"], batch["gt_future_yaw"][..., None]], -1),
+        ],
+        2,
+    ).double()
+    flagged = bool(
+        collision_flags(
+            ego,
+            torch.tensor([[4.5, 1.8]]).double(),
+            agents,
+            torch.tensor([[[alen, 1.8]]]).double(),
+            torch.ones(1, 1, 7, dtype=torch.bool),
+        )[0]
+    )
+    if flagged:
+        assert float(pen.detach()) > 0 and float(plan.grad.abs().sum()) > 0
+    else:
+        assert float(pen.detach()) == 0.0 and float(plan.grad.abs().sum()) == 0.0
 
 
 def test_collision_penalty_uses_ego_frame_poses_and_the_ego_future():

@@ -249,6 +249,12 @@ class ModelConfig:
     # mapped back to (x, y, yaw) (riskmm.frenet). With cost_param "residual" the untrained
     # planner is then route_cv (current speed along the route).
     plan_frame: str = "ego"
+    # The stage that trains the occupancy and flow heads: 2 (the paper: they belong to risk
+    # recognition, trained with the planner) or 1: with scenario awareness (the paper: "the
+    # occupancy map is for perception, the risk map for planning"), so that a frozen perception
+    # (train.freeze_perception) includes them and stage 2 trains the risk map and the cost map
+    # alone on the cached F_p and F_p' (a stage-2 step then costs the planning stage only).
+    occupancy_stage: int = 2
 
     def __post_init__(self):
         if self.fusion not in FUSION_KINDS:
@@ -265,6 +271,8 @@ class ModelConfig:
             )
         if self.cost_param not in COST_PARAMS:
             raise ValueError(f"cost_param: expected one of {COST_PARAMS}, got {self.cost_param!r}")
+        if self.occupancy_stage not in (1, 2) or isinstance(self.occupancy_stage, bool):
+            raise ValueError(f"occupancy_stage: expected 1 or 2, got {self.occupancy_stage!r}")
         if self.plan_frame not in PLAN_FRAMES:
             raise ValueError(f"plan_frame: expected one of {PLAN_FRAMES}, got {self.plan_frame!r}")
         _check_real("risk_supervision", self.risk_supervision, 0.0)

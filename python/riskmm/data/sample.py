@@ -38,10 +38,13 @@ are taken at ts, not at its delayed frame; the ego's own box removed; the ego's 
 Planner (the ego at index 0, then every GT vehicle / truck of ``gt_ids``, in that order):
     ``veh_ids [V]`` int64 (the ego's is its agent id), ``veh_is_ego [V]`` bool,
     ``veh_pose [V, 3]`` float32 (x, y, yaw at t, ego frame), ``veh_size [V, 2]`` (length, width),
-    ``veh_speed [V]`` (m/s along its heading at t, the displacement from the previous key frame,
-    else to the next one; key frames only, so a scene stored with raw 10 Hz frames gives the
-    same inputs; ``veh_speed_valid [V]`` bool), ``veh_future [V, F, 3]``
-    (x, y, yaw in the vehicle's own frame at t: x forward along its heading),
+    ``veh_speed [V]`` (m/s along its heading at t: the second-order backward difference of its
+    positions at the two previous key frames and t, ``(3 p_t − 4 p_{t−1} + p_{t−2}) / (2·0.5 s)``,
+    exact under constant acceleration; the first-order one from the previous key frame when the
+    one before is missing, else the displacement to the next key frame; key frames only, so a
+    scene stored with raw 10 Hz frames gives the same inputs; ``veh_speed_valid [V]`` bool),
+    ``veh_future [V, F, 3]`` (x, y, yaw in the vehicle's own frame at t: x forward along its
+    heading),
     ``veh_future_valid [V, F]`` bool; ``veh_command [V, 3]`` float32 one-hot (left, straight,
     right) from the heading change over the next 40 m of the vehicle's whole remaining recorded
     path (``riskmm.data.route``: where it goes, never when), ``veh_route [V, P, 3]`` float32 the
@@ -620,6 +623,10 @@ class V2XSampleDataset(Dataset):
                 disp = (p0[:2] - pk[:2]) if dt < 0 else (pk[:2] - p0[:2])
                 heading = np.array([math.cos(p0[2]), math.sin(p0[2])])
                 speed[vi] = float(disp @ heading) / (abs(dt) * RAW_DT)
+                p2 = world_pose(vi, t + 2 * dt) if dt < 0 else None
+                if p2 is not None:  # second order: (3 p_t - 4 p_t-1 + p_t-2) / (2 dt)
+                    d2 = 3.0 * p0[:2] - 4.0 * pk[:2] + p2[:2]
+                    speed[vi] = float(d2 @ heading) / (2.0 * abs(dt) * RAW_DT)
                 speed_valid[vi] = True
         future = to_local_xy_yaw(poses[:, 1:], poses[:, :1]) * valid[:, 1:, None]
         size = np.array(

@@ -120,6 +120,18 @@ def _gt_agents(batch: dict, b: int):
     return poses, boxes[:, 3:5].astype(np.float64), valid
 
 
+def perception_outputs(model: nn.Module, batch: dict) -> dict:
+    """What a frozen perception computes for ``batch`` (``RiskMM.perception``; for a model
+    without that method, ``scene_feature`` + ``det`` + ``pred``): the values a shared perception
+    dict holds."""
+    if hasattr(model, "perception"):
+        return model.perception(batch)
+    p = model.scene_feature(batch)
+    p["det"] = model.detection_head(p["features"])
+    p["pred"] = model.prediction_head(p["features"])
+    return p
+
+
 def route_cv_plan(route, speed: float, steps: int) -> np.ndarray:
     """The ``route_cv`` reference (DESIGN §8): ``steps`` poses ``[steps, 3]`` (x, y, yaw, the
     vehicle's own frame) of keeping the current ``speed`` along its lane route ``route [P, 3]``
@@ -213,7 +225,7 @@ def evaluate(
     the uniform one (the ablation "does the plan depend on the map?").
 
     ``perception``: a dict (filled on first use) from the samples of a batch (scenario, ego,
-    timestamp) to the model's scenario-awareness outputs (``scene_feature`` + ``det`` + ``pred``),
+    timestamp) to the model's perception outputs (:func:`perception_outputs`),
     shared by models with one frozen perception (planner variants warm-started from one
     ``stage1.pt``): each is computed once, by the first model evaluated with the dict; a model
     whose perception weights differ from that one's is refused (ValueError). ``latency_ms`` is
@@ -304,10 +316,7 @@ def _evaluate(
             outputs = model(batch, stage=2)
         else:
             if key not in perception:
-                p = model.scene_feature(batch)
-                p["det"] = model.detection_head(p["features"])
-                p["pred"] = model.prediction_head(p["features"])
-                perception[key] = p
+                perception[key] = perception_outputs(model, batch)
                 t0 = time.perf_counter()  # the perception is shared: time the planning stage
             outputs = model(batch, stage=2, features=perception[key])
         dets = model.detect(outputs)
@@ -552,6 +561,7 @@ __all__ = [
     "evaluate",
     "gaussian_map",
     "mean_ego_risk_map",
+    "perception_outputs",
     "route_cv_plan",
     "sweep",
 ]

@@ -211,13 +211,29 @@ class FeatureCache:
                 b = to_device(source.batch([i]), device)
                 k = b["index"][0]
                 if k not in self.store:
-                    self.store[k] = model.scene_feature(b)["features"][0].detach()
+                    self.store[k] = self._entry(model, b)
 
-    def features(self, model: nn.Module, batch: dict) -> torch.Tensor:
+    @staticmethod
+    def _entry(model: nn.Module, batch: dict):
+        """One sample's cached tensors: F_p, and F_p' when the perception includes the
+        occupancy head (``model.occupancy_stage = 1``)."""
+        if getattr(getattr(model, "config", None), "occupancy_stage", 2) == 1:
+            p = model.perception(batch)
+            return {
+                "features": p["features"][0].detach(),
+                "occupancy_feature": p["occupancy_feature"][0].detach(),
+            }
+        return model.scene_feature(batch)["features"][0].detach()
+
+    def features(self, model: nn.Module, batch: dict) -> torch.Tensor | dict:
+        """The batch's cached F_p ``[B, C, H, W]`` (or a dict of F_p and F_p', as stored)."""
         keys = list(batch["index"])
         missing = [k for k in keys if k not in self.store]
         if missing:
             raise KeyError(f"feature_cache: sample {missing[0]} was never cached (fill first)")
+        first = self.store[keys[0]]
+        if isinstance(first, dict):
+            return {n: torch.stack([self.store[k][n] for k in keys]) for n in first}
         return torch.stack([self.store[k] for k in keys])
 
 

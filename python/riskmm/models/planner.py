@@ -39,9 +39,10 @@ from riskmm.ops.mpc import STATUS_OK, mpc_solve
 WHEELBASE_RATIO = 0.6  # wheelbase / box length
 MIN_WHEELBASE = 0.5  # m (guards zero-size boxes)
 YAW_WEIGHT = 1.0  # rad² against m² in the planning MSE
-# Collision penalty: each box is covered by CIRCLES discs along its length; a pair of discs costs
-# relu(r_i + r_j + SAFETY_MARGIN - d_ij)². Agents whose current centre lies within SELF_RADIUS of a
-# vehicle's are that vehicle itself (distinct boxes cannot be that close without overlapping).
+# Collision penalty (RiskMM*, on the pairs CR flags): each box is covered by CIRCLES discs along
+# its length; a flagged pair of discs costs relu(r_i + r_j + SAFETY_MARGIN - closest gap)². Agents
+# whose current centre lies within SELF_RADIUS of a vehicle's are that vehicle itself (distinct
+# boxes cannot be that close without overlapping).
 CIRCLES = 3
 SAFETY_MARGIN = 0.5  # m
 SELF_RADIUS = 1.0  # m
@@ -179,18 +180,26 @@ class MPCPlanner(nn.Module):
 
 @float32_island
 def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
-    """RiskMM*'s differentiable collision penalty of ``plan [ΣV, 6, 3]`` (own frames) against the
-    other agents' GT futures, a scalar (mean over the planned vehicles).
+    """RiskMM*'s collision penalty of ``plan [ΣV, 6, 3]`` (own frames), acting on what CR counts
+    (DESIGN §4): a scalar, the mean over the planned vehicles.
 
-    The agents of a sample are its GT boxes (``gt_future`` with ``gt_future_valid`` and
-    ``gt_mask``; sizes from ``gt_boxes``) plus the ego (its GT future ``veh_future`` of the
-    ``veh_is_ego`` vehicle, since the ego's own box is not among the GT boxes); a vehicle skips the
-    agent that is itself (current centre within ``SELF_RADIUS``). Each box (the plan's with the
-    vehicle's size, the agent's at its GT pose of the same step) is covered by ``CIRCLES`` discs
-    along its length of radius ``hypot(width/2, length/(2·CIRCLES))``; every pair of discs costs
-    ``relu(r_i + r_j + SAFETY_MARGIN − d_ij)²`` (m²). Zero when no agent is within the margin,
-    C¹ and growing monotonically as an agent approaches. Sums over agents, steps and disc pairs.
-    """
+    Each planned vehicle is checked as CR checks the ego: its plan (current pose first, ego frame)
+    against every other road user of its sample, the GT boxes with their GT futures and, for the
+    other vehicles, the ego with its GT future (the ego's own box is not among the GT boxes); an
+    agent whose current centre lies within ``SELF_RADIUS`` of the vehicle's is the vehicle itself.
+    A (step k ≥ 1, agent j) pair counts where CR's rule flags it on the plan as it is:
+    ``TTC_jk < 0.9 s`` and ``lateral_jk < 3.5 m`` (``ops.time_to_collision``, the metric's own op,
+    on the detached poses). A counted pair costs, smoothly, how deep the two boxes come into each
+    other within the TTC horizon: each box is covered by ``CIRCLES`` discs along its length (radius
+    ``hypot(width/2, length/(2·CIRCLES))``, so boxes that touch have overlapping discs), each
+    pair of discs moves linearly at the finite-difference velocities of the op (relative velocity
+    w, offset d) and costs ``relu(r_i + r_j + SAFETY_MARGIN − min_{τ∈[0, 0.9]} |d + w τ|)²``
+    (m²). So the penalty, and its gradient, is exactly zero for a plan CR does not flag, and
+    positive for one it flags; the gradient pushes the closest approach apart. Sums over agents,
+    steps and disc pairs."""
+    from riskmm.metrics.planning import LATERAL_THRESHOLD, TTC_THRESHOLD
+    from riskmm.ops import time_to_collision
+
     mask = batch["veh_mask"].bool()
     n = plan.shape[0]
     if n == 0:
@@ -200,32 +209,62 @@ def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
     pose = packed(batch, "veh_pose").to(dtype)
     size = packed(batch, "veh_size").to(dtype)
     sample = vehicle_sample(batch)  # [N]
-    ego_plan = plan_to_ego(plan, pose)  # [N, K, 3]
-    k = plan.shape[1]
+    path = torch.cat([pose[:, None], plan_to_ego(plan, pose)], 1)  # [N, T, 3], now first
+    t = path.shape[1]
 
-    # Agents per sample: GT boxes, then the ego's GT future.
-    gt_xy = batch["gt_future"].to(dtype)  # [B, G, K, 2]
-    gt_yaw = batch["gt_future_yaw"].to(dtype)
-    gt_valid = batch["gt_future_valid"].bool() & batch["gt_mask"].bool()[..., None]
-    gt_now = batch["gt_boxes"][..., :2].to(dtype)
-    gt_size = batch["gt_boxes"][..., 3:5].to(dtype)
+    # Road users per sample (now + future, ego frame): the GT boxes, then the ego's GT future.
+    gt_mask = batch["gt_mask"].bool()
+    g_pose = torch.cat(
+        [
+            batch["gt_boxes"][..., None, [0, 1, 6]].to(dtype),
+            torch.cat([batch["gt_future"], batch["gt_future_yaw"][..., None]], -1).to(dtype),
+        ],
+        2,
+    )  # [B, G, T, 3]
+    g_valid = torch.cat([gt_mask[..., None], batch["gt_future_valid"].bool()], 2)
+    g_valid = g_valid & gt_mask[..., None]
     is_ego = batch["veh_is_ego"].bool() & mask
     has_ego = is_ego.any(1)
     e_idx = is_ego.float().argmax(1)
     rows = torch.arange(b_n, device=mask.device)
     e_pose = batch["veh_pose"][rows, e_idx].to(dtype)  # [B, 3]
-    e_fut = plan_to_ego(batch["veh_future"][rows, e_idx].to(dtype), e_pose)  # [B, K, 3]
-    e_valid = batch["veh_future_valid"][rows, e_idx].bool() & has_ego[:, None]
-    a_xy = torch.cat([gt_xy, e_fut[:, None, :, :2]], 1)  # [B, G+1, K, 2]
-    a_yaw = torch.cat([gt_yaw, e_fut[:, None, :, 2]], 1)
-    a_valid = torch.cat([gt_valid, e_valid[:, None]], 1)
-    a_now = torch.cat([gt_now, e_pose[:, None, :2]], 1)
-    a_size = torch.cat([gt_size, batch["veh_size"][rows, e_idx].to(dtype)[:, None]], 1)
+    e_fut = plan_to_ego(batch["veh_future"][rows, e_idx].to(dtype), e_pose)
+    e_path = torch.cat([e_pose[:, None], e_fut], 1)  # [B, T, 3]
+    e_valid = torch.cat([has_ego[:, None], batch["veh_future_valid"][rows, e_idx].bool()], 1)
+    e_valid = e_valid & has_ego[:, None]
+    a_pose = torch.cat([g_pose, e_path[:, None]], 1)[sample]  # [N, A, T, 3]
+    a_valid = torch.cat([g_valid, e_valid[:, None]], 1)[sample]  # [N, A, T]
+    gt_size = batch["gt_boxes"][..., 3:5].to(dtype)
+    e_size = batch["veh_size"][rows, e_idx].to(dtype)[:, None]
+    a_size = torch.cat([gt_size, e_size], 1)[sample]  # [N, A, 2]
+    not_self = (a_pose[:, :, 0, :2] - pose[:, None, :2]).norm(dim=-1) >= SELF_RADIUS
+    a_valid = a_valid & not_self[..., None] & a_valid[..., :1]
+    a_pose = torch.where(a_valid[..., None], a_pose, torch.zeros_like(a_pose))
+    if a_pose.shape[1] == 0:
+        return plan.sum() * 0
 
-    a_xy, a_yaw, a_valid = a_xy[sample], a_yaw[sample], a_valid[sample]  # [N, A, K, ·]
-    a_now, a_size = a_now[sample], a_size[sample]  # [N, A, 2]
-    not_self = (a_now - pose[:, None, :2]).norm(dim=-1) >= SELF_RADIUS  # [N, A]
-    valid = a_valid & not_self[..., None]
+    # Which (agent, step) pairs CR flags on this plan (no gradient: a mask).
+    with torch.no_grad():
+        ttc, lateral = time_to_collision(
+            path.detach().double().cpu(),
+            size.detach().double().cpu(),
+            a_pose.detach().double().cpu(),
+            a_size.detach().double().cpu(),
+            a_valid.cpu(),
+            dt=DT,
+            horizon=TTC_THRESHOLD,
+        )
+        flag = (ttc < TTC_THRESHOLD) & (lateral < LATERAL_THRESHOLD)
+        flag[..., 0] = False
+        flag = flag.to(plan.device)
+    if not bool(flag.any()):
+        return plan.sum() * 0
+
+    def velocity(p, valid):  # [..., T, 2] -> the op's finite differences
+        v = (p[..., 1:, :] - p[..., :-1, :]) / DT
+        if valid is not None:
+            v = v * (valid[..., 1:] & valid[..., :-1])[..., None].to(dtype)
+        return torch.cat([v, v[..., -1:, :]], -2)
 
     def discs(xy, yaw, length, width):
         # xy [..., 2], yaw [...], length / width broadcast to yaw -> centres [..., C, 2], r [...]
@@ -238,16 +277,23 @@ def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
         r = torch.hypot(0.5 * width, 0.5 * length / CIRCLES)
         return cen, r
 
-    v_cen, v_r = discs(
-        ego_plan[..., :2], ego_plan[..., 2], size[:, None, 0].expand(n, k), size[:, None, 1]
-    )  # [N, K, C, 2], [N, 1] -> broadcast
-    a_cen, a_r = discs(
-        a_xy, a_yaw, a_size[..., None, 0].expand_as(a_yaw), a_size[..., None, 1]
-    )  # [N, A, K, C, 2], [N, A, 1]
-    diff = v_cen[:, None, :, :, None, :] - a_cen[:, :, :, None, :, :]  # [N, A, K, C, C, 2]
-    d = (diff.square().sum(-1) + 1e-12).sqrt()
-    reach = (v_r[:, None, :, None, None] + a_r[..., None, None] + SAFETY_MARGIN).expand_as(d)
-    pen = torch.relu(reach - d).square() * valid[..., None, None].to(dtype)
+    v_e = velocity(path[..., :2], None)  # [N, T, 2]
+    v_a = velocity(a_pose[..., :2], a_valid)  # [N, A, T, 2]
+    c_e, r_e = discs(path[..., :2], path[..., 2], size[:, None, 0].expand(n, t), size[:, None, 1])
+    c_a, r_a = discs(
+        a_pose[..., :2],
+        a_pose[..., 2],
+        a_size[..., None, 0].expand_as(a_pose[..., 2]),
+        a_size[..., None, 1],
+    )  # [N, A, T, C, 2], [N, A, 1]
+    d = c_a[:, :, :, None, :, :] - c_e[:, None, :, :, None, :]  # [N, A, T, C, C, 2]
+    w = (v_a - v_e[:, None])[:, :, :, None, None, :]  # [N, A, T, 1, 1, 2]
+    ww = w.square().sum(-1)
+    tau = (-(d * w).sum(-1) / ww.clamp(min=1e-12)).clamp(0.0, TTC_THRESHOLD)
+    gap = ((d + w * tau[..., None]).square().sum(-1) + 1e-12).sqrt()
+    reach = r_e[:, None, :, None, None] + r_a[..., None, None] + SAFETY_MARGIN
+    pen = torch.relu(reach - gap).square()
+    pen = torch.where(flag[..., None, None], pen, torch.zeros_like(pen))
     return pen.sum() / n
 
 

@@ -27,9 +27,11 @@ each non-ego vehicle's risk-map query sits at the nearest detected box centre wi
 ``QUERY_SNAP`` m (else its GT position): the risk map then attends from what the model perceived.
 
 Training has two stages (``forward(batch, stage)``): stage 1 runs scenario awareness and its two
-auxiliary heads; stage 2 runs everything. ``loss`` returns each term the outputs allow, unweighted
-as the heads define them (the planner's terms come weighted from ``planning_loss``), and
-``"total"`` = Σ weight·term with each head's ``loss_weights``.
+auxiliary heads (and, with ``model.occupancy_stage = 1``, the occupancy and flow heads: then they
+are part of the perception, :meth:`RiskMM.perception`); stage 2 runs everything. ``loss``
+returns each term the outputs allow, unweighted as the heads define them (the planner's terms
+come weighted from ``planning_loss``), and ``"total"`` = Σ weight·term with each head's
+``loss_weights``.
 """
 
 from __future__ import annotations
@@ -189,6 +191,8 @@ class RiskMM(nn.Module):
         # --- risk recognition and planning ---
         self.occupancy_head = OccupancyHead(cfg, self.grid, steps=data.future + 1)
         self.flow_head = FlowHead(cfg, self.grid, steps=data.future)
+        if cfg.occupancy_stage == 1:  # the heads belong to the perception (model docstring)
+            self.PERCEPTION = (*RiskMM.PERCEPTION, "occupancy_head", "flow_head")
         self.risk_map, self.cost_map, self.planner = build_planner(
             cfg, self.grid, data.future, context_width(cfg)
         )
@@ -224,8 +228,9 @@ class RiskMM(nn.Module):
     )
 
     def perception_modules(self) -> list[nn.Module]:
-        """Scenario awareness and its auxiliary heads (what ``train.freeze_perception`` freezes
-        in stage 2)."""
+        """Scenario awareness and its auxiliary heads, and with ``model.occupancy_stage = 1`` the
+        occupancy and flow heads (what ``train.freeze_perception`` freezes in stage 2; their
+        names: ``self.PERCEPTION``)."""
         return [m for name in self.PERCEPTION if (m := getattr(self, name)) is not None]
 
     def freeze_perception(self, frozen: bool = True) -> None:
@@ -283,6 +288,19 @@ class RiskMM(nn.Module):
             )
         return {"features": f_p, "fused": f_s, "bits": bits}
 
+    def perception(self, batch: dict) -> dict:
+        """Everything :meth:`perception_modules` compute for a batch (what a frozen perception's
+        caches hold): :meth:`scene_feature`'s outputs, ``det``, ``pred`` and, with
+        ``model.occupancy_stage = 1``, ``occupancy``, ``flow`` and ``occupancy_feature`` (F_p').
+        Passed back as ``forward(batch, 2, features=...)``, it gives ``forward(batch, 2)``."""
+        out = self.scene_feature(batch)
+        out["det"] = self.detection_head(out["features"])
+        out["pred"] = self.prediction_head(out["features"])
+        if self.config.occupancy_stage == 1:
+            out["occupancy"], out["occupancy_feature"] = self.occupancy_head(out["features"])
+            out["flow"] = self.flow_head(out["occupancy_feature"])
+        return out
+
     def forward(
         self, batch: dict, stage: int = 2, features: torch.Tensor | dict | None = None
     ) -> dict:
@@ -296,7 +314,9 @@ class RiskMM(nn.Module):
         only), either F_p alone (a tensor: the outputs then hold no ``det`` / ``pred`` and the
         loss no detection / prediction terms, constants for a frozen perception) or a dict of
         those outputs (``features`` and any of ``fused``, ``bits``, ``det``, ``pred``), which are
-        passed through."""
+        passed through; with ``model.occupancy_stage = 1`` the dict may also hold
+        ``occupancy_feature`` (F_p'; then the occupancy and flow heads do not run, and ``occupancy``
+        / ``flow`` are passed through when given)."""
         if stage not in (1, 2):
             raise ValueError(f"stage: expected 1 or 2, got {stage!r}")
         map_shape = self.map_grid.shape if self.map_encoder is not None else None
@@ -306,14 +326,15 @@ class RiskMM(nn.Module):
                 raise ValueError("features: precomputed F_p is for stage 2 only")
             out = dict(features) if isinstance(features, dict) else {"features": features}
         else:
-            out = self.scene_feature(batch)
-            out["det"] = self.detection_head(out["features"])
-            out["pred"] = self.prediction_head(out["features"])
+            out = self.perception(batch)
         f_p = out["features"]
         if stage == 1:
             return out
-        out["occupancy"], f_occ = self.occupancy_head(f_p)  # F_p': the risk map's feature
-        out["flow"] = self.flow_head(f_occ)
+        if "occupancy_feature" in out:  # computed with the perception (occupancy_stage 1)
+            f_occ = out["occupancy_feature"]
+        else:
+            out["occupancy"], f_occ = self.occupancy_head(f_p)  # F_p': the risk map's feature
+            out["flow"] = self.flow_head(f_occ)
         veh_mask = batch["veh_mask"].bool()
         speed, size = batch["veh_speed"], batch["veh_size"]
         ctx = self.vehicle_context(batch)  # [B, V, k] or None
