@@ -13,31 +13,54 @@ from riskmm.report.demo_report import CLAIMS, Claim, decide, expected_orderings
 
 ROWS = (
     "riskmm",
-    "ego_only",
     "riskmm_star",
+    "ego_only",
     "cnn_planner",
     "cnn_residual",
+    "route_cv",
     "constant_velocity",
     "gt_trajectory",
 )
-MODEL_ROWS = ("riskmm", "ego_only", "riskmm_star", "cnn_planner", "cnn_residual")
+MODEL_ROWS = ("riskmm", "riskmm_star", "ego_only", "cnn_planner", "cnn_residual")
 
 
-def _check_report(out):
+def _check_report(out, seeds):
     rep = json.loads((out / "report.json").read_text())
     assert tuple(rep["rows"]) == ROWS
     for name in MODEL_ROWS:
         assert set(METRICS) <= set(rep["rows"][name]), name
         assert set(rep["ci95"][name]) >= {"ap@0.5", "epa", "ade", "cr"}, name
+        # the per-seed table: every planner row, every seed
+        assert set(rep["seeds"][name]) == {str(s) for s in seeds}, name
+        assert {"ade", "cr"} <= set(rep["seeds"][name][str(seeds[0])])
+        # the row is the mean over its seeds
+        mean = np.mean([rep["seeds"][name][str(s)]["ade"] for s in seeds])
+        assert rep["rows"][name]["ade"] == pytest.approx(mean), name
     for name in ("riskmm", "riskmm_star"):  # rows with a risk map
         assert {"risk_lift", "risk_entropy"} <= set(rep["rows"][name])
         assert {"risk_lift", "risk_entropy"} <= set(rep["ci95"][name])
     assert "risk_lift" not in rep["rows"]["cnn_planner"]
-    assert {"ade", "cr"} <= set(rep["rows"]["constant_velocity"])
-    assert {"ade", "cr"} <= set(rep["ci95"]["constant_velocity"])
+    for name in ("constant_velocity", "route_cv"):
+        assert {"ade", "cr"} <= set(rep["rows"][name])
+        assert {"ade", "cr"} <= set(rep["ci95"][name])
     assert "cr" in rep["rows"]["gt_trajectory"]
     assert set(rep["ordering"]) == {c.name for c in CLAIMS}
-    assert {"ade", "ade_learned_map", "ci95"} <= set(rep["ablation"]["uniform_risk_map"])
+    for k in (
+        "riskmm ade < route_cv",
+        "riskmm_mean_map ade > 1.1 x riskmm",
+        "riskmm risk_lift > 2 x riskmm_mean_map",
+        "riskmm ade < ego_only",
+    ):
+        assert k in rep["ordering"]
+    for name in ("uniform_risk_map", "mean_map"):
+        assert {"ade", "ade_learned_map", "ci95", "risk_lift"} <= set(rep["ablation"][name])
+    assert set(rep["reference_maps"]) == {"mean_map", "gaussian"}
+    for v in rep["reference_maps"].values():
+        assert np.isfinite(v["risk_lift"])
+    # the mean map's lift is the lift the ablation measured with that map in place
+    assert rep["reference_maps"]["mean_map"]["risk_lift"] == pytest.approx(
+        rep["ablation"]["mean_map"]["risk_lift"]
+    )
     for v in rep["ordering"].values():
         assert set(v) == {"held", "diff", "ci95"} and isinstance(v["held"], bool)
     md = (out / "report.md").read_text()
@@ -62,7 +85,7 @@ def test_quick_demo_with_the_real_model(tmp_path):
     from riskmm.cli import main
 
     assert main(["demo", "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
-    rep = _check_report(tmp_path)
+    rep = _check_report(tmp_path, seeds=[0, 1])
     assert rep["settings"]["quick"] is True
     assert rep["settings"]["bootstrap_resamples"] == 50
     # one test scene: every resample is the same split, so no claim can be held
@@ -108,6 +131,9 @@ def test_scale_and_constant_claims():
     d = decide(c, rows, boots)
     assert d["diff"] == pytest.approx(1.0) and d["held"]
     assert c.name == "riskmm risk_lift > 3"
+    assert Claim("riskmm_mean_map", "ade", "riskmm", False, 1.1).name == (
+        "riskmm_mean_map ade > 1.1 x riskmm"
+    )
     # the claim on the wrong side is not shown
     d = decide(Claim("riskmm", "risk_lift", None, lower=False, const=5.0), rows, boots)
     assert not d["held"] and d["ci95"][1] < 0

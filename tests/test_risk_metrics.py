@@ -13,7 +13,16 @@ from hypothesis import strategies as st
 
 from riskmm.metrics import MetricAccumulator
 from riskmm.metrics import risk as R
-from riskmm.metrics.bootstrap import bootstrap, ci95, paired, resample_counts
+from riskmm.metrics.bootstrap import (
+    bootstrap,
+    ci95,
+    paired,
+    ratio_bootstrap,
+    ratio_table,
+    ratio_value,
+    resample_counts,
+    resample_plan,
+)
 
 # ---------------------------------------------------------------------------------------------
 # conflict cells, lift, entropy
@@ -162,6 +171,48 @@ def test_bootstrap_resamples_whole_scenes_and_its_interval_holds_the_estimate():
     # same seed, same resamples
     again = bootstrap(scenes, ["ade"], n=200, seed=3)
     np.testing.assert_array_equal(again["ade"], boot["ade"])
+
+
+def test_the_bootstrap_over_seeds_and_scenes_equals_a_brute_force_loop():
+    """DESIGN §4: with several training seeds a resample draws seeds and scenes together; its
+    value is the mean over the drawn seeds of each seed's metric on the drawn scenes."""
+    rng = np.random.default_rng(5)
+    n_scenes, n_seeds, n = 5, 3, 40
+    rows = {  # row -> per seed, per scene accumulators (two planners on the same scenes)
+        r: [[_scene_acc(rng, int(rng.integers(1, 4))) for _ in range(n_scenes)] for _ in range(3)]
+        for r in ("a", "b")
+    }
+    keys = ("ade", "cr", "risk_lift", "risk_entropy")
+    scenes_c, seeds_c = resample_plan(n_scenes, n_seeds, n, seed=2)
+    assert scenes_c.shape == (n, n_scenes) and (scenes_c.sum(1) == n_scenes).all()
+    assert seeds_c.shape == (n, n_seeds) and (seeds_c.sum(1) == n_seeds).all()
+    np.testing.assert_array_equal(scenes_c, resample_counts(n_scenes, n, 2))  # same scene draws
+    boots = {
+        r: ratio_bootstrap([ratio_table(s, keys) for s in per], keys, scenes_c, seeds_c)
+        for r, per in rows.items()
+    }
+    for i in range(n):  # brute force: merge, compute, average over the drawn seeds
+        for r, per in rows.items():
+            for k in keys:
+                vals = []
+                for s, times in enumerate(seeds_c[i]):
+                    m = MetricAccumulator.merged(per[s], scenes_c[i]).compute()[k]
+                    vals += [m] * int(times)
+                assert boots[r][k][i] == pytest.approx(np.mean(vals)), (r, k, i)
+    # the point value: the mean over seeds of each seed's value on every scene
+    for k in keys:
+        want = np.mean([MetricAccumulator.merged(s).compute()[k] for s in rows["a"]])
+        got = ratio_value([ratio_table(s, keys) for s in rows["a"]], k)
+        assert got == pytest.approx(want)
+    # a row without seeds (a reference) is the same whatever seeds are drawn
+    ref = ratio_bootstrap([ratio_table(rows["a"][0], keys)], keys, scenes_c, seeds_c)
+    for i in range(n):
+        assert ref["ade"][i] == pytest.approx(
+            MetricAccumulator.merged(rows["a"][0], scenes_c[i]).compute()["ade"]
+        )
+    # the paired difference uses the same draws for both rows
+    d = boots["a"]["ade"] - boots["b"]["ade"]
+    assert np.isfinite(d).all()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,34 +1,36 @@
-"""``riskmm demo``: the whole study on synthetic scenes, one command (README's first command).
+"""``riskmm demo``: the whole study on synthetic scenes, one call (the CLI's ``riskmm demo`` parses
+its arguments and calls :func:`run_demo`; nothing here imports the CLI).
 
-1. Synthesise a V2X set under ``DIR/data`` (small LiDARs, 16 beams × 512 azimuths, for speed;
-   the test scenes also with their raw 10 Hz frames, so communication delay is real), or reuse
-   it: ``DIR/data/.riskmm_demo.json`` records the synth options, and a set with the same options
-   is kept between runs.
-2. Build every train and test sample once, in memory (shared by all models).
-3. Train, under ``DIR/runs/<name>`` (the shipped ``demo`` config; what it turns on is listed in
-   the report):
+The protocol (DESIGN §8): three splits; everything that chooses reads validate (the demo itself
+chooses nothing: its config and levers were chosen on validate, ``benches/planner_levers.py``);
+test is read once, here, for the report.
 
-   * ``riskmm``: stage 1 (scenario awareness), then stage 2 with that perception frozen
-     (``train.freeze_perception``; F_p of every sample computed once);
-   * ``ego_only`` (``model.fusion = none``: the ego's LiDAR alone): both stages likewise;
-   * ``riskmm_star`` (RiskMM* of Table I: the collision penalty on), ``cnn_planner`` (Table II:
-     direct regression of the plan from F_p, no risk map, no MPC) and ``cnn_residual`` (a CNN
-     correcting the constant-velocity rollout, a stronger extra baseline): stage 2 only, on
-     riskmm's frozen ``stage1.pt`` perception, so the planners are compared on one perception
-     as in the paper's Table II; the planner rows also train with ``planner_seeds`` further
-     seeds (the table's row is the first seed, the others are listed).
-4. Evaluate all on the held-out ``test`` split with 95 % bootstrap intervals over the test
-   scenes (:mod:`riskmm.engine.evaluation`), the constant-velocity and GT-trajectory references,
-   riskmm with its risk map replaced by a uniform one (does the plan depend on the map?), and the
-   robustness sweep (paper Fig. 5) of riskmm and ego_only.
-5. Decide each expected ordering by a paired bootstrap of the difference (the same resampled
-   scenes for both rows; :mod:`riskmm.report.demo_report`): "held" only when its interval
-   excludes 0, else "not shown" with the numbers.
-6. Write ``DIR/report.md``, ``DIR/report.json`` (``rows``, ``ci95``, ``ordering``, ``seeds``,
-   ``ablation``, ``sweep``, ``timing_s``, ``settings``) and ``DIR/figures/*.png``.
+1. Synthesise a V2X set under ``DIR/data`` (train / validate / test scenes; small LiDARs, 16
+   beams × 512 azimuths; the test scenes also with their raw 10 Hz frames, for a real delay axis:
+   no key-frame input depends on them), or reuse it: ``DIR/data/.riskmm_demo.json`` records the
+   synth options.
+2. Build every train and test sample once, in memory.
+3. Two perceptions, stage 1 only (seed 0): riskmm's (cooperative fusion) and ego_only's (the
+   ego's LiDAR alone).
+4. Stage 2 of every planner row for every seed of ``seeds`` on the frozen perception of its
+   row (F_p / F_p' of every train sample computed once and shared): ``riskmm``, ``riskmm_star``
+   (the collision term on what CR counts), ``cnn_planner`` (Table II's direct regression),
+   ``cnn_residual`` (a CNN correcting constant velocity) on riskmm's perception, ``ego_only`` on
+   its own.
+5. Evaluate every row and seed on test (perception outputs shared), with the references
+   ``constant_velocity``, ``route_cv`` and ``gt_trajectory``; for riskmm, the risk-map reference
+   maps (its mean ego map over the train split, a fixed Gaussian ahead) and the ablations with
+   W_r replaced at test time by that mean map and by the uniform map.
+6. 95 % intervals of every ratio metric (ADE, CR, EPA, risk_lift, …) from a bootstrap that draws
+   test scenes and training seeds together (:func:`riskmm.metrics.bootstrap.ratio_bootstrap`);
+   AP and the occupancy metrics (one perception per row, the same for every seed) from the
+   bootstrap over scenes. Each expected ordering is decided by the paired interval of its
+   difference (the same draws for both rows): "held" only when it excludes 0.
+7. Latency (batch 1, the full model), the robustness sweep (paper Fig. 5), figures, and
+   ``DIR/report.md`` / ``report.json`` / ``figures/``.
 
-``--quick`` (for CI, a few minutes on 2 cores) uses fewer, shorter scenes, a handful of steps, a
-one-point sweep and 50 bootstrap resamples; its numbers only show that everything runs.
+``--quick`` (CI, a few minutes on 2 cores): a handful of scenes and steps, two seeds, 50
+resamples; its numbers only show that everything runs.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -46,15 +48,17 @@ import numpy as np
 from riskmm.config import Config, load_config
 
 MARKER = ".riskmm_demo.json"
-#: name -> (config overrides, warm start from riskmm's stage1.pt and train stage 2 only)
-VARIANTS = {
-    "riskmm": ((), False),
-    "ego_only": (("model.fusion=none",), False),
-    "riskmm_star": (("model.collision_penalty=1.0",), True),
-    "cnn_planner": (("model.planner=cnn",), True),
-    "cnn_residual": (("model.planner=cnn_residual",), True),
+#: row -> (config overrides, the perception it plans on: its own stage 1 or riskmm's)
+ROWS = {
+    "riskmm": ((), "riskmm"),
+    "riskmm_star": (("model.collision_penalty=1.0",), "riskmm"),
+    "ego_only": (("model.fusion=none",), "ego_only"),
+    "cnn_planner": (("model.planner=cnn",), "riskmm"),
+    "cnn_residual": (("model.planner=cnn_residual",), "riskmm"),
 }
-PLANNER_ROWS = ("riskmm", "riskmm_star", "cnn_planner", "cnn_residual")
+PERCEPTIONS = {"riskmm": (), "ego_only": ("model.fusion=none",)}
+REFERENCES = ("route_cv", "constant_velocity", "gt_trajectory")
+PLANNER_KEYS = ("ade", "cr", "box_collision_rate", "risk_lift", "risk_entropy")
 
 
 @dataclass(frozen=True)
@@ -73,25 +77,24 @@ class DemoSettings:
     viz_samples: int
     eval_samples: int | None  # test samples evaluated (evenly spaced); None = all
     n_boot: int  # bootstrap resamples for the intervals
-    planner_seeds: tuple[int, ...] = field(default=())  # extra seeds of the planner rows
-    seed_rows: tuple[str, ...] = PLANNER_ROWS  # the rows trained with planner_seeds too
+    seeds: tuple[int, ...] = (0, 1, 2)  # stage-2 seeds of every planner row
     sweep_every: int = 1  # the robustness sweep evaluates every n-th test sample
+    latency_samples: int = 16  # test samples timed at batch 1 (the full model)
 
 
 FULL = DemoSettings(
-    # 10 scenes (7 for training) overfit the planner; 30 cost little more (synthesis ~2.5 s and
-    # sample building ~0.6 s per scene).
-    scenes=30,
+    # 60 scenes: 34 train, 8 validate, 18 test (synthesis ~2 s a scene).
+    scenes=60,
     duration_s=10.0,
     warmup_s=5.0,
     beams=16,
     azimuths=512,
-    split=(0.7, 0.0, 0.3),
+    split=(34 / 60, 8 / 60, 18 / 60),
     raw_splits=("test",),
     overrides=(
         "train.steps_stage1=300",
         "train.batch_size=2",
-        "train.checkpoint_every=100",
+        "train.checkpoint_every=300",
     ),
     sweep={
         "pos_noise_std": (0.2, 0.6, 1.0),
@@ -101,21 +104,18 @@ FULL = DemoSettings(
     viz_samples=2,
     eval_samples=None,
     n_boot=1000,
-    # One more seed of stage 2 for riskmm and the two CNN planners (each ~1 minute here); the
-    # budget (20 minutes in all) leaves no room for more.
-    planner_seeds=(1,),
-    seed_rows=("riskmm", "cnn_planner", "cnn_residual"),
-    # 9 perturbed settings build their samples anew: every 2nd test sample (63) keeps the sweep
-    # at ~3 minutes; its clean point is computed on the same 63.
-    sweep_every=2,
+    seeds=(0, 1, 2),
+    # 9 perturbed settings build their samples anew: every 4th test sample keeps the sweep at
+    # about a minute and a half; its clean point is computed on the same samples.
+    sweep_every=4,
 )
 QUICK = DemoSettings(
-    scenes=3,
+    scenes=4,
     duration_s=6.0,
     warmup_s=3.0,
     beams=16,
     azimuths=512,
-    split=(0.67, 0.0, 0.33),
+    split=(0.5, 0.25, 0.25),
     raw_splits=("test",),
     overrides=(
         "train.steps_stage1=2",
@@ -127,7 +127,8 @@ QUICK = DemoSettings(
     viz_samples=1,
     eval_samples=3,
     n_boot=50,
-    planner_seeds=(),
+    seeds=(0, 1),
+    latency_samples=2,
 )
 
 
@@ -179,6 +180,42 @@ def ensure_data(
     return True
 
 
+class _Study:
+    """One demo run's state: settings, sources, perceptions, trained models and results."""
+
+    def __init__(self, out: Path, s: DemoSettings, seed: int, overrides, progress, factory):
+        self.out, self.s, self.seed, self.overrides = out, s, seed, tuple(overrides)
+        self.progress, self.factory = progress, factory
+        self.timing: dict[str, float] = {}
+        self.stage1: dict[str, dict] = {}  # perception -> stage1.pt's model state
+        self.caches: dict = {}  # perception -> FeatureCache over the train split
+        self.test_perception: dict[str, dict] = {}  # perception -> shared test outputs
+        self.models: dict[str, dict] = {}  # row -> seed -> model
+        self.results: dict[str, dict] = {}  # row -> seed -> evaluate() result
+        self.ablations: dict[str, dict] = {}  # "mean_map" / "uniform" -> seed -> result
+        self.mean_maps: dict = {}  # seed -> riskmm's mean ego map over the train split
+
+    def say(self, msg: str) -> None:
+        if self.progress:
+            print(f"[demo] {msg}", file=sys.stderr, flush=True)
+
+    def config(self, extra=(), seed: int | None = None) -> Config:
+        s = self.seed if seed is None else seed
+        return load_config("demo", [*self.s.overrides, *self.overrides, *extra, f"train.seed={s}"])
+
+    def timed(self, key: str):
+        study = self
+
+        class _T:
+            def __enter__(self):
+                self.t = time.perf_counter()
+
+            def __exit__(self, *exc):
+                study.timing[key] = study.timing.get(key, 0.0) + time.perf_counter() - self.t
+
+        return _T()
+
+
 def run_demo(
     out: str | os.PathLike = "runs/demo",
     *,
@@ -190,250 +227,383 @@ def run_demo(
 ) -> dict:
     """Runs the demo (module docstring); returns the report dict (also written)."""
     import torch
-    from torch.utils.data import Subset
 
-    from riskmm.data import V2XSampleDataset
-    from riskmm.engine import SampleSource, evaluate, load_split, setup_distributed, sweep, train
-    from riskmm.engine.evaluation import METRICS
-    from riskmm.engine.loop import FeatureCache
-    from riskmm.errors import DataError
+    from riskmm.engine import setup_distributed
     from riskmm.models import build_model
-    from riskmm.report.demo_report import expected_orderings, report_md
-    from riskmm.report.figures import loss_figure, plot_sweep, render
-    from riskmm.report.tables import json_safe, markdown_table
 
-    model_factory = model_factory or build_model
-    dist = setup_distributed()  # one process; the GPU when there is one, else the CPU
-    s = QUICK if quick else FULL
     out = Path(out)
     figures = out / "figures"
     try:
         figures.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise OSError(e.errno, f"--out: cannot create {figures}: {e.strerror}") from None
-    timing: dict[str, float] = {}
-    t_all = time.perf_counter()
-
-    def say(msg: str) -> None:
-        if progress:
-            print(f"[demo] {msg}", file=sys.stderr, flush=True)
-
-    def config(extra=(), seed_=seed) -> Config:
-        return load_config("demo", [*s.overrides, f"train.seed={seed_}", *overrides, *extra])
-
-    t = time.perf_counter()
-    made = ensure_data(out / "data", s, seed, progress)
-    timing["synth"] = time.perf_counter() - t
-    say(("synthesised" if made else "reusing") + f" {s.scenes} scenes under {out / 'data'}")
-
-    base = config()
-    torch.set_num_threads(base.train.num_threads or max(1, min(2, os.cpu_count() or 1)))
-    t = time.perf_counter()
-    try:
-        train_src = load_split(out / "data", "train", base, progress=progress)
-    except DataError as e:  # a cached set this riskmm cannot read: synthesise it again
-        say(f"cached set unreadable ({str(e)[:80]}...): synthesising again")
-        ensure_data(out / "data", s, seed, progress, force=True)
-        train_src = load_split(out / "data", "train", base, progress=progress)
-    bar = None if progress else False  # the index's progress bar, if it is built here
-    test_ds = V2XSampleDataset(out / "data", "test", base.data, progress=bar)
-    keep = list(range(len(test_ds)))
-    if s.eval_samples is not None and len(keep) > s.eval_samples:
-        keep = np.linspace(0, len(keep) - 1, s.eval_samples).round().astype(int).tolist()
-    test_src = SampleSource(Subset(test_ds, keep), in_memory=True)
-    timing["samples"] = time.perf_counter() - t
-    say(f"{len(train_src)} train and {len(test_src)} test samples in memory")
-
-    rows: dict[str, dict] = {}
-    ci: dict[str, dict] = {}
-    boots: dict[str, dict] = {}
-    models, runs, results, seeds = {}, {}, {}, {}
-    train_cache = FeatureCache()  # riskmm's frozen perception, shared by the planner rows
-    test_perception: dict = {}  # likewise on the test split
-    stage1 = None
-
-    def train_one(name, extra, warm, seed_, run):
-        cfg = config([*extra, *(["train.steps_stage1=0"] if warm else [])], seed_)
-        if run.exists():
-            shutil.rmtree(run)
-        say(f"training {name} (seed {seed_}: {cfg.train.steps_stage1} + {cfg.train.steps_stage2})")
-        shared = name != "ego_only" and cfg.train.freeze_perception
-        res = train(
-            cfg,
-            run,
-            data=train_src,
-            dist=dist,
-            model_factory=model_factory,
-            progress=progress,
-            init_state=stage1 if warm else None,
-            feature_cache=train_cache if shared else None,
-        )
-        return cfg, res
-
-    for name, (extra, warm) in VARIANTS.items():
-        t = time.perf_counter()
-        cfg, res = train_one(name, extra, warm, seed, out / "runs" / name)
-        timing[f"train_{name}"] = time.perf_counter() - t
-        if name == "riskmm":
-            ck = torch.load(out / "runs" / name / "checkpoints" / "stage1.pt", weights_only=True)
-            stage1 = ck["model"]
-        t = time.perf_counter()
-        frozen = cfg.train.freeze_perception
-        shared = frozen and name in ("riskmm_star", "cnn_planner", "cnn_residual")
-        r = evaluate(
-            res.model,
-            test_src,
-            cfg,
-            device=dist.device,
-            progress=progress,
-            desc=f"eval {name}",
-            n_boot=s.n_boot,
-            perception=test_perception if shared else None,
-        )
-        timing[f"eval_{name}"] = time.perf_counter() - t
-        rows[name], ci[name], boots[name] = r["metrics"], r["ci95"], r["bootstrap"]["metrics"]
-        results[name] = r
-        models[name], runs[name] = res.model, out / "runs" / name
-        if name in s.seed_rows and s.planner_seeds:
-            seeds[name] = {str(seed): _seed_row(r["metrics"])}
-            for extra_seed in s.planner_seeds:
-                t = time.perf_counter()
-                run = out / "runs" / f"{name}_seed{extra_seed}"
-                # every seed of every planner row starts from the same frozen perception
-                cfg_s, res_s = train_one(name, extra, True, extra_seed, run)
-                r_s = evaluate(
-                    res_s.model,
-                    test_src,
-                    cfg_s,
-                    device=dist.device,
-                    n_boot=0,
-                    perception=test_perception if cfg_s.train.freeze_perception else None,
-                )
-                seeds[name][str(extra_seed)] = _seed_row(r_s["metrics"])
-                timing[f"seeds_{name}"] = timing.get(f"seeds_{name}", 0.0) + (
-                    time.perf_counter() - t
-                )
-    ref = results["riskmm"]
-    rows["constant_velocity"] = ref["references"]["constant_velocity"]
-    rows["gt_trajectory"] = ref["references"]["gt_trajectory"]
-    ci["constant_velocity"] = ref["references_ci95"]["constant_velocity"]
-    ci["gt_trajectory"] = ref["references_ci95"]["gt_trajectory"]
-    boots["constant_velocity"] = ref["bootstrap"]["constant_velocity"]
-    boots["gt_trajectory"] = ref["bootstrap"]["gt_trajectory"]
-
-    # Does the plan depend on the map? riskmm with W_r replaced by the uniform map.
-    t = time.perf_counter()
-    uni = evaluate(
-        models["riskmm"],
-        test_src,
-        base,
-        device=dist.device,
-        n_boot=s.n_boot,
-        risk_override="uniform",
-        perception=test_perception if base.train.freeze_perception else None,
+    st = _Study(
+        out, QUICK if quick else FULL, seed, overrides, progress, model_factory or build_model
     )
-    timing["eval_uniform_map"] = time.perf_counter() - t
-    uniform_row = {k: uni["metrics"][k] for k in ("ade", "cr", "risk_lift")}
-    boots["riskmm_uniform_map"] = uni["bootstrap"]["metrics"]
-    ablation = {
-        "uniform_risk_map": {
-            "ade": uni["metrics"]["ade"],
-            "cr": uni["metrics"]["cr"],
-            "risk_lift": uni["metrics"].get("risk_lift"),
-            "ade_learned_map": rows["riskmm"]["ade"],
-            "ci95": uni["ci95"]["ade"],
+    st.dist = setup_distributed()  # one process; the GPU when there is one, else the CPU
+    t_all = time.perf_counter()
+    with st.timed("synth"):
+        made = ensure_data(out / "data", st.s, seed, progress)
+    st.say(("synthesised" if made else "reusing") + f" {st.s.scenes} scenes under {out / 'data'}")
+    base = st.config()
+    torch.set_num_threads(base.train.num_threads or max(1, min(2, os.cpu_count() or 1)))
+    with st.timed("samples"):
+        _load_sources(st, base)
+    for name in PERCEPTIONS:
+        with st.timed(f"stage1_{name}"):
+            _train_perception(st, name)
+    for row in ROWS:
+        for s in st.s.seeds:
+            with st.timed(f"stage2_{row}"):
+                _train_planner(st, row, s)
+            with st.timed(f"eval_{row}"):
+                _evaluate_row(st, row, s)
+    with st.timed("latency"):
+        latency = _latency(st)
+    report = _assemble(st, base, latency)
+    with st.timed("figures"):
+        report["figures"] = _figures(st, base)
+    with st.timed("sweep"):
+        report["sweep"] = _sweep(st, base)
+    from riskmm.report.figures import plot_sweep
+
+    plot_sweep(report["sweep"], figures / "robustness.png")
+    report["figures"]["robustness"] = "figures/robustness.png"
+    st.timing["total"] = time.perf_counter() - t_all
+    report["timing_s"] = st.timing
+    _write(st, report)
+    st.say(f"done in {st.timing['total']:.0f} s: {out / 'report.md'}")
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# the steps
+
+
+def _load_sources(st: _Study, base: Config) -> None:
+    from torch.utils.data import Subset
+
+    from riskmm.data import V2XSampleDataset
+    from riskmm.engine import SampleSource, load_split
+    from riskmm.errors import DataError
+
+    try:
+        st.train_src = load_split(st.out / "data", "train", base, progress=st.progress)
+    except DataError as e:  # a cached set this riskmm cannot read: synthesise it again
+        st.say(f"cached set unreadable ({str(e)[:80]}...): synthesising again")
+        ensure_data(st.out / "data", st.s, st.seed, st.progress, force=True)
+        st.train_src = load_split(st.out / "data", "train", base, progress=st.progress)
+    bar = None if st.progress else False
+    test_ds = V2XSampleDataset(st.out / "data", "test", base.data, progress=bar)
+    keep = list(range(len(test_ds)))
+    if st.s.eval_samples is not None and len(keep) > st.s.eval_samples:
+        keep = np.linspace(0, len(keep) - 1, st.s.eval_samples).round().astype(int).tolist()
+    st.test_keep = keep
+    st.test_src = SampleSource(Subset(test_ds, keep), in_memory=True)
+    st.say(f"{len(st.train_src)} train and {len(st.test_src)} test samples in memory")
+
+
+def _train_perception(st: _Study, name: str) -> None:
+    """Stage 1 of one perception (seed ``st.seed``); keeps its stage1.pt state."""
+    import torch
+
+    from riskmm.engine import train
+
+    cfg = st.config([*PERCEPTIONS[name], "train.steps_stage2=0"])
+    run = st.out / "runs" / f"{name}_stage1"
+    if run.exists():
+        shutil.rmtree(run)
+    st.say(f"stage 1 of the {name} perception ({cfg.train.steps_stage1} steps)")
+    train(cfg, run, data=st.train_src, dist=st.dist, model_factory=st.factory, progress=st.progress)
+    ck = torch.load(run / "checkpoints" / "stage1.pt", weights_only=True)
+    st.stage1[name] = ck["model"]
+
+
+def _train_planner(st: _Study, row: str, seed: int) -> None:
+    """Stage 2 of one row and seed, on its frozen perception (module docstring)."""
+    from riskmm.engine import train
+    from riskmm.engine.loop import FeatureCache
+
+    extra, perception = ROWS[row]
+    cfg = st.config([*extra, "train.steps_stage1=0"], seed)
+    run = st.out / "runs" / f"{row}_seed{seed}"
+    if run.exists():
+        shutil.rmtree(run)
+    st.say(f"stage 2 of {row}, seed {seed} ({cfg.train.steps_stage2} steps)")
+    cache = st.caches.setdefault(perception, FeatureCache())
+    res = train(
+        cfg,
+        run,
+        data=st.train_src,
+        dist=st.dist,
+        model_factory=st.factory,
+        progress=st.progress,
+        init_state=st.stage1[perception],
+        feature_cache=cache if cfg.train.freeze_perception else None,
+    )
+    st.models.setdefault(row, {})[seed] = (res.model, cfg, run)
+
+
+def _evaluate_row(st: _Study, row: str, seed: int) -> None:
+    """The row's model of one seed on test; riskmm also with its reference maps and the
+    ablations (W_r replaced by its mean train map, and by the uniform map)."""
+    from riskmm.engine import evaluate
+    from riskmm.engine.evaluation import gaussian_map, mean_ego_risk_map
+
+    model, cfg, _ = st.models[row][seed]
+    _, perception = ROWS[row]
+    shared = st.test_perception.setdefault(perception, {})
+    first = seed == st.s.seeds[0]
+    # intervals of AP / occupancy (the perception's, the same for every seed): first seed only
+    n_boot = st.s.n_boot if first and row in ("riskmm", "ego_only") else 0
+    kw = dict(device=st.dist.device, batch_size=8, perception=shared)
+    ref_maps = {}
+    if row == "riskmm":
+        cache = st.caches.get(perception)
+        mm = mean_ego_risk_map(model, st.train_src, device=st.dist.device, features=cache)
+        st.mean_maps[seed] = mm
+        ref_maps = {"mean_map": mm, "gaussian": gaussian_map(cfg.data.bev_grid())}
+    r = evaluate(
+        model,
+        st.test_src,
+        cfg,
+        n_boot=n_boot,
+        reference_maps=ref_maps,
+        desc=f"eval {row} seed {seed}",
+        **kw,
+    )
+    st.results.setdefault(row, {})[seed] = r
+    if row == "riskmm":
+        for name, override in (("mean_map", st.mean_maps[seed]), ("uniform", "uniform")):
+            a = evaluate(model, st.test_src, cfg, n_boot=0, risk_override=override, **kw)
+            st.ablations.setdefault(name, {})[seed] = a
+
+
+def _latency(st: _Study) -> dict[str, float]:
+    """ms per frame of each row's full model (perception + planning) at batch 1, first seed, on
+    the first ``latency_samples`` test samples (the first one a warm-up)."""
+    import torch
+
+    from riskmm.engine.distributed import to_device
+
+    out = {}
+    n = min(st.s.latency_samples, len(st.test_src))
+    for row in ROWS:
+        model, _, _ = st.models[row][st.s.seeds[0]]
+        model.eval()
+        times = []
+        with torch.no_grad():
+            for i in range(n):
+                batch = to_device(st.test_src.batch([i]), st.dist.device)
+                t0 = time.perf_counter()
+                model.detect(model(batch, stage=2))
+                if st.dist.device.type == "cuda":
+                    torch.cuda.synchronize(st.dist.device)
+                times.append(1000.0 * (time.perf_counter() - t0))
+        out[row] = float(np.mean(times[1:] if len(times) > 1 else times))
+    return out
+
+
+def _assemble(st: _Study, base: Config, latency: dict) -> dict:
+    """Rows, intervals, per-seed tables, ablations, reference maps and the orderings."""
+    from riskmm.engine.evaluation import METRICS
+    from riskmm.metrics.accumulator import MetricAccumulator
+    from riskmm.metrics.bootstrap import ci95, ratio_bootstrap, ratio_value, resample_plan
+    from riskmm.report.demo_report import ACC_KEY, expected_orderings
+
+    seeds = list(st.s.seeds)
+    first = seeds[0]
+    ref = st.results["riskmm"][first]
+    n_scenes = ref["meta"]["scenes"]
+    scene_c, seed_c = resample_plan(n_scenes, len(seeds), st.s.n_boot, 0)
+    rk = MetricAccumulator.RATIO_KEYS
+
+    def tables(results_by_seed, key="metrics"):
+        return [results_by_seed[s]["ratio_tables"][key] for s in seeds]
+
+    rows, ci, boots, per_seed = {}, {}, {}, {}
+
+    def add_row(name, tabs, base_metrics, scene_boot=None, scene_ci=None):
+        row = dict(base_metrics)
+        boot = {}
+        if st.s.n_boot:
+            b = ratio_bootstrap(tabs, rk, scene_c, seed_c)
+        for metric, acc_key in ACC_KEY.items():
+            if acc_key not in rk or metric not in row:
+                continue
+            row[metric] = ratio_value(tabs, acc_key)
+            if st.s.n_boot:
+                boot[metric] = b[acc_key]
+        if scene_boot:  # AP / occupancy: the bootstrap over scenes of the first seed
+            for k, v in scene_boot.items():
+                boot.setdefault(k, v)
+        rows[name], boots[name] = row, boot
+        c = {k: ci95(v) for k, v in boot.items() if k in row}
+        for k, v in (scene_ci or {}).items():
+            c.setdefault(k, v)
+        ci[name] = c
+
+    for row in ROWS:
+        res = st.results[row]
+        r0 = res[first]
+        scene_boot = r0.get("bootstrap", {}).get("metrics")
+        scene_ci = r0.get("ci95")
+        if scene_boot is None:  # the shared perception's (riskmm's) intervals of AP / EPA / occ.
+            own = st.results[ROWS[row][1]][first]
+            scene_boot = {
+                k: v
+                for k, v in own.get("bootstrap", {}).get("metrics", {}).items()
+                if k not in PLANNER_KEYS
+            }
+            scene_ci = {k: v for k, v in own.get("ci95", {}).items() if k not in PLANNER_KEYS}
+        metrics = dict(r0["metrics"])
+        metrics["latency_ms"] = latency.get(row, float("nan"))
+        add_row(row, tables(res), metrics, scene_boot, scene_ci)
+        per_seed[row] = {
+            str(s): {k: res[s]["metrics"].get(k) for k in PLANNER_KEYS if k in res[s]["metrics"]}
+            for s in seeds
         }
+    for name in REFERENCES:  # no seeds: the first seed's run carries them
+        if name == "gt_trajectory":
+            rows[name] = dict(ref["references"][name])
+            gt = ref.get("bootstrap", {}).get("gt_trajectory", {})
+            boots[name] = {k: v for k, v in gt.items()}
+            ci[name] = {k: ci95(v) for k, v in gt.items()}
+            continue
+        add_row(name, [ref["ratio_tables"][name]], ref["references"][name])
+    # ablations of riskmm (every seed): W_r replaced by its mean train map / the uniform map
+    ablation_rows = {}
+    for name, key in (("mean_map", "riskmm_mean_map"), ("uniform", "riskmm_uniform_map")):
+        res = st.ablations[name]
+        m = {k: res[first]["metrics"].get(k) for k in PLANNER_KEYS}
+        add_row(key, tables(res), m)
+        ablation_rows[key] = rows.pop(key)
+    ablation = {
+        "mean_map": {
+            **{k: ablation_rows["riskmm_mean_map"].get(k) for k in ("ade", "cr", "risk_lift")},
+            "ade_learned_map": rows["riskmm"]["ade"],
+            "ci95": ci.pop("riskmm_mean_map")["ade"],
+        },
+        "uniform_risk_map": {
+            **{k: ablation_rows["riskmm_uniform_map"].get(k) for k in ("ade", "cr", "risk_lift")},
+            "ade_learned_map": rows["riskmm"]["ade"],
+            "ci95": ci.pop("riskmm_uniform_map")["ade"],
+        },
+    }
+    reference_maps = {}
+    for name in ("mean_map", "gaussian"):
+        tabs = [st.results["riskmm"][s]["ratio_tables"]["reference_maps"][name] for s in seeds]
+        v = ratio_value(tabs, "risk_lift")
+        entry = {"risk_lift": v}
+        if st.s.n_boot:
+            b = ratio_bootstrap(tabs, ("risk_lift",), scene_c, seed_c)["risk_lift"]
+            boots[f"{name}_reference"] = {"risk_lift": b}
+            entry["ci95"] = ci95(b)
+        reference_maps[name] = entry
+    claim_rows = {**rows, **ablation_rows}
+    ordering = expected_orderings(claim_rows, boots, n_scenes=n_scenes)
+    return {
+        "rows": rows,
+        "ci95": ci,
+        "ordering": ordering,
+        "seeds": per_seed,
+        "ablation": ablation,
+        "reference_maps": reference_maps,
+        "settings": {
+            "quick": st.s is QUICK,
+            "synth": synth_options(st.s, st.seed),
+            "overrides": [*st.s.overrides, *st.overrides],
+            "steps": [base.train.steps_stage1, base.train.steps_stage2],
+            "train_samples": len(st.train_src),
+            "test_samples": len(st.test_src),
+            "test_scenes": n_scenes,
+            "bootstrap_resamples": st.s.n_boot,
+            "bootstrap_unit": "test scenes and stage-2 seeds, drawn together",
+            "levers": _levers(base),
+            "planner_seeds": seeds,
+            "sweep_samples": len(st.test_keep[:: st.s.sweep_every]),
+            "metrics": list(METRICS),
+        },
     }
 
-    # Figures: losses, Fig. 3 / Fig. 4 for a few test samples, robustness curves.
-    figs: dict[str, str] = {}
-    loss_figure({k: runs[k] for k in VARIANTS}, figures / "losses.png")
-    figs["losses"] = "figures/losses.png"
-    n_viz = min(s.viz_samples, len(test_src))
-    picks = np.linspace(0, len(test_src) - 1, n_viz).round().astype(int).tolist()
-    viz_paths = render(models["riskmm"], [test_src.batch([i]) for i in picks], base, figures)
-    figs["fig3"] = [os.path.relpath(p, out) for p in viz_paths if "fig3_" in os.path.basename(p)]
-    figs["fig4"] = [os.path.relpath(p, out) for p in viz_paths if "fig4_" in os.path.basename(p)]
-    t = time.perf_counter()
 
-    sweep_keep = keep[:: s.sweep_every]
+def _figures(st: _Study, base: Config) -> dict:
+    from riskmm.report.figures import loss_figure, render
+
+    figures = st.out / "figures"
+    first = st.s.seeds[0]
+    runs = {
+        "riskmm (stage 1)": st.out / "runs" / "riskmm_stage1",
+        "ego_only (stage 1)": st.out / "runs" / "ego_only_stage1",
+        **{row: st.models[row][first][2] for row in ROWS},
+    }
+    loss_figure(runs, figures / "losses.png")
+    figs: dict = {"losses": "figures/losses.png"}
+    model = st.models["riskmm"][first][0]
+    n_viz = min(st.s.viz_samples, len(st.test_src))
+    picks = np.linspace(0, len(st.test_src) - 1, n_viz).round().astype(int).tolist()
+    paths = render(model, [st.test_src.batch([i]) for i in picks], base, figures)
+    figs["fig3"] = [os.path.relpath(p, st.out) for p in paths if "fig3_" in os.path.basename(p)]
+    figs["fig4"] = [os.path.relpath(p, st.out) for p in paths if "fig4_" in os.path.basename(p)]
+    return figs
+
+
+def _sweep(st: _Study, base: Config) -> dict:
+    """The robustness sweep of riskmm and ego_only (first seed) on every ``sweep_every``-th test
+    sample (paper Fig. 5)."""
+    from torch.utils.data import Subset
+
+    from riskmm.data import V2XSampleDataset
+    from riskmm.engine import SampleSource, sweep
+
+    keep = st.test_keep[:: st.s.sweep_every]
+    bar = None if st.progress else False
 
     def make_source(c: Config) -> SampleSource:
-        return SampleSource(
-            Subset(V2XSampleDataset(out / "data", "test", c.data, progress=bar), sweep_keep),
-            in_memory=False,
-        )
+        ds = V2XSampleDataset(st.out / "data", "test", c.data, progress=bar)
+        return SampleSource(Subset(ds, keep), in_memory=False)
 
+    first = st.s.seeds[0]
     # ego_only encodes the ego's LiDAR alone: pose noise on the other agents never reaches it
     # (its rows on the noise axes are its clean row, exactly); a delay can change which agents'
     # labels make the GT, so it is evaluated on the delay axis.
     sw = sweep(
-        {"riskmm": models["riskmm"], "ego_only": models["ego_only"]},
+        {"riskmm": st.models["riskmm"][first][0], "ego_only": st.models["ego_only"][first][0]},
         make_source,
         base,
-        grid=s.sweep,
-        device=dist.device,
+        grid=st.s.sweep,
+        device=st.dist.device,
         only={"ego_only": ("delay_ms",)},
-        clean={"riskmm": rows["riskmm"], "ego_only": rows["ego_only"]}
-        if s.sweep_every == 1
-        else None,
+        batch_size=8,
     )
-    sw["samples"] = len(sweep_keep)
-    timing["sweep"] = time.perf_counter() - t
-    plot_sweep(sw, figures / "robustness.png")
-    figs["robustness"] = "figures/robustness.png"
-    timing["total"] = time.perf_counter() - t_all
-
-    ordering = expected_orderings(
-        {**rows, "riskmm_uniform_map": uniform_row}, boots, n_scenes=ref["meta"]["scenes"]
-    )
-    report = {
-        "rows": rows,
-        "ci95": ci,
-        "ordering": ordering,
-        "seeds": seeds,
-        "ablation": ablation,
-        "timing_s": timing,
-        "figures": figs,
-        "sweep": sw,
-        "settings": {
-            "quick": quick,
-            "synth": synth_options(s, seed),
-            "overrides": [*s.overrides, *overrides],
-            "steps": [base.train.steps_stage1, base.train.steps_stage2],
-            "train_samples": len(train_src),
-            "test_samples": len(test_src),
-            "test_scenes": ref["meta"]["scenes"],
-            "bootstrap_resamples": s.n_boot,
-            "levers": _levers(base),
-            "planner_seeds": [seed, *s.planner_seeds] if s.planner_seeds else [seed],
-            "sweep_samples": len(sweep_keep),
-        },
-    }
-    (out / "report.json").write_text(json.dumps(json_safe(report), indent=2))
-    (out / "report.md").write_text(report_md(report, METRICS, markdown_table))
-    say(f"done in {timing['total']:.0f} s: {out / 'report.md'}")
-    return report
+    sw["samples"] = len(keep)
+    return sw
 
 
-def _seed_row(m: dict) -> dict:
-    return {k: m.get(k) for k in ("ade", "cr", "box_collision_rate", "risk_lift")}
+def _write(st: _Study, report: dict) -> None:
+    from riskmm.engine.evaluation import METRICS
+    from riskmm.report.demo_report import report_md
+    from riskmm.report.tables import json_safe, markdown_table
+
+    (st.out / "report.json").write_text(json.dumps(json_safe(report), indent=2))
+    (st.out / "report.md").write_text(report_md(report, METRICS, markdown_table))
 
 
 def _levers(cfg: Config) -> dict:
-    """The issue-15 switches of the config the demo trains with (the report lists them)."""
+    """The switches beyond the paper of the config the demo trains with (the report lists
+    them; the `paper` config keeps them all off)."""
     m, t = cfg.model, cfg.train
     return {
         "model.route_command": m.route_command,
+        "model.plan_frame": m.plan_frame,
         "model.risk_feature": m.risk_feature,
         "model.risk_geometry": m.risk_geometry,
         "model.risk_supervision": m.risk_supervision,
         "model.cost_param": m.cost_param,
+        "model.occupancy_stage": m.occupancy_stage,
         "train.freeze_perception": t.freeze_perception,
         "train.steps_stage2": t.steps_stage2,
     }
 
 
-from riskmm.cli.demo import add_parser, run_cli  # noqa: E402  (the command, re-exported)
-
-__all__ = ["FULL", "QUICK", "add_parser", "run_cli", "run_demo"]
+__all__ = ["FULL", "QUICK", "ROWS", "DemoSettings", "ensure_data", "run_demo"]

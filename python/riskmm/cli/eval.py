@@ -96,6 +96,7 @@ def _run(args, model_factory) -> int:
     )
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "eval.json")
     result.pop("bootstrap", None)  # the resampled values (numpy), for paired comparisons
+    result.pop("ratio_tables", None)  # per-scene sums (numpy), for the seeds × scenes bootstrap
     with open(out, "w") as f:
         json.dump(json_safe(result), f, indent=2)
     print(markdown_table(result_rows("model", result)))

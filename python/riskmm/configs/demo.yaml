@@ -53,6 +53,13 @@ model:
   # risk feature through the attention alone, where the map looks (geometry), and a weak
   # supervision of W_r by the conflict cells. The paper config keeps them all off.
   route_command: true
+  # Issue 20 (chosen on the validate split; benches/RESULTS.md "planner levers"): the MPC plans
+  # along each vehicle's lane route (its state s, l, φ in the route's Frenet frame; the turn is
+  # in the route, not in the linearised dynamics), and the occupancy / flow heads train with the
+  # perception in stage 1, so that stage 2 (on the frozen perception) trains the planning stage
+  # alone: every planner row then affords three seeds.
+  plan_frame: route
+  occupancy_stage: 1
   cost_param: residual
   risk_feature: attention
   risk_geometry: true

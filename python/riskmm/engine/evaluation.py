@@ -66,7 +66,8 @@ from riskmm.engine.runlog import mpc_failure_count
 from riskmm.engine.source import SampleSource
 from riskmm.frames import KEY_DT, ROUTE_SPACING, box7_to_5
 from riskmm.frenet import path_pose
-from riskmm.metrics.bootstrap import N_BOOT, bootstrap, ci95
+from riskmm.metrics.accumulator import MetricAccumulator
+from riskmm.metrics.bootstrap import N_BOOT, bootstrap, ci95, ratio_table
 
 #: The metrics of DESIGN §7, in table order.
 METRICS = (
@@ -160,7 +161,7 @@ def mean_ego_risk_map(
     for start in range(0, len(source), batch_size):
         idx = list(range(start, min(start + batch_size, len(source))))
         batch = to_device(source.batch(idx), device)
-        f = None if features is None else features.features(model, batch).to(device)
+        f = None if features is None else features.features(model, batch)
         out = model(batch, stage=2) if f is None else model(batch, stage=2, features=f)
         if out.get("risk_map") is None:
             raise ValueError("model: has no risk map")
@@ -441,6 +442,21 @@ def _evaluate(
     }
     if ref_maps:
         out["reference_maps"] = out_refs
+    # Per scene (sorted names), the (numerator, denominator) of every ratio metric: what a
+    # bootstrap over scenes and training seeds needs (riskmm.metrics.bootstrap.ratio_bootstrap;
+    # not JSON).
+    order = sorted(scenes)
+    out["meta"]["scene_names"] = order
+    rk = MetricAccumulator.RATIO_KEYS
+    out["ratio_tables"] = {
+        "metrics": ratio_table([scenes[k][0] for k in order], rk),
+        "constant_velocity": ratio_table([scenes[k][1] for k in order], rk),
+        "route_cv": ratio_table([scenes[k][2] for k in order], rk),
+        "reference_maps": {
+            name: ratio_table([ref_scenes[name].get(k) or _new_accumulator(cfg) for k in order], rk)
+            for name in ref_maps
+        },
+    }
     if n_boot:
         # Per-scene accumulators, resampled (DESIGN §4 Intervals). bits / latency are not
         # resampled (a cost, not a result).

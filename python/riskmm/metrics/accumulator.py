@@ -269,6 +269,29 @@ class MetricAccumulator:
         for k, v in flags.items():
             self._flags[k].append(v)
 
+    #: The metrics that are a ratio of two sums over samples (so a resample's value is a ratio of
+    #: weighted sums: ``riskmm.metrics.bootstrap.ratio_bootstrap``); AP and the occupancy metrics
+    #: are not.
+    RATIO_KEYS = ("ade", "cr", "box_cr", "cr_gt", "box_cr_gt", "epa", "risk_lift", "risk_entropy")
+
+    def ratio(self, key: str) -> tuple[float, float]:
+        """``(numerator, denominator)`` of a metric of :attr:`RATIO_KEYS`: ``compute()[key]`` is
+        their quotient (NaN for a zero denominator), and accumulating several parts adds them."""
+        if key == "ade":
+            return float(self._ade_sum), float(self._ade_n)
+        if key in self._flags:
+            parts = self._flags[key]
+            flags = np.concatenate(parts) if parts else np.zeros(0, bool)
+            return float(flags.sum()), float(flags.size)
+        if key == "epa":
+            hits, fp, counted = self._epa
+            return float(hits - self.alpha * fp), float(counted)
+        if key == "risk_lift":
+            return float(self._lift[0]), float(self._lift[1])
+        if key == "risk_entropy":
+            return float(self._entropy[0]), float(self._entropy[1])
+        raise KeyError(f"key: {key!r} is not a ratio metric ({', '.join(self.RATIO_KEYS)})")
+
     def compute(self) -> dict[str, float]:
         """Every metric of the split so far (NaN where no data was added)."""
         out: dict[str, float] = {}

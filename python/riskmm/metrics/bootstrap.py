@@ -43,6 +43,71 @@ def bootstrap(
     return out
 
 
+def resample_plan(
+    n_scenes: int, n_seeds: int = 1, n: int = N_BOOT, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(scene_counts [n, n_scenes], seed_counts [n, n_seeds])``: how often each test scene and
+    each training seed is drawn in each resample, scenes and seeds drawn together (DESIGN §4:
+    "the resample draws seeds and scenes together"). The scene draws are
+    :func:`resample_counts`'s for the same ``seed``; the seed draws come from their own generator
+    (``[seed, 1]``), so adding seeds does not change which scenes a resample draws."""
+    scenes = resample_counts(n_scenes, n, seed)
+    rng = np.random.default_rng([seed, 1])
+    idx = rng.integers(0, n_seeds, size=(n, n_seeds))
+    seeds = np.stack([np.bincount(row, minlength=n_seeds) for row in idx])
+    return scenes, seeds
+
+
+def ratio_table(scenes: Sequence[MetricAccumulator], keys: Sequence[str]) -> dict[str, np.ndarray]:
+    """``{key: [n_scenes, 2]}``: each scene's (numerator, denominator) of the ratio metrics
+    ``keys`` (:attr:`MetricAccumulator.RATIO_KEYS`)."""
+    return {k: np.array([acc.ratio(k) for acc in scenes], np.float64).reshape(-1, 2) for k in keys}
+
+
+def ratio_value(tables: Sequence[dict[str, np.ndarray]], key: str) -> float:
+    """The point value of a ratio metric over seeds: the mean over the seeds' tables of (Σ
+    numerators / Σ denominators) over all scenes (NaN where a seed has no data)."""
+    vals = []
+    for t in tables:
+        num, den = t[key][:, 0].sum(), t[key][:, 1].sum()
+        vals.append(num / den if den else float("nan"))
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def ratio_bootstrap(
+    tables: Sequence[dict[str, np.ndarray]],
+    keys: Sequence[str],
+    scene_counts: np.ndarray,
+    seed_counts: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """``{key: [n]}``: a ratio metric recomputed on every resample of scenes and seeds at once
+    (vectorised; equal to merging the drawn scenes' accumulators and computing, seed by seed).
+
+    ``tables``: one :func:`ratio_table` per training seed of the row (scenes in the same order
+    for every row compared); a row with one table (a reference, no seeds) is the same on every
+    seed draw. ``seed_counts [n, n_seeds]`` (:func:`resample_plan`): with several tables, the
+    resample's value is the mean over the drawn seeds (with multiplicity) of each drawn seed's
+    value on the drawn scenes; None: the plain mean over the tables."""
+    sc = np.asarray(scene_counts, np.float64)
+    out = {}
+    for k in keys:
+        num = np.stack([t[k][:, 0] for t in tables], 1)  # [n_scenes, S]
+        den = np.stack([t[k][:, 1] for t in tables], 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v = (sc @ num) / (sc @ den)  # [n, S]
+        if v.shape[1] == 1 or seed_counts is None:
+            out[k] = v.mean(1) if v.shape[1] > 1 else v[:, 0]
+            continue
+        w = np.asarray(seed_counts, np.float64)
+        if w.shape[1] != v.shape[1]:
+            raise ValueError(
+                f"seed_counts: {w.shape[1]} seeds drawn, the row has {v.shape[1]} tables"
+            )
+        with np.errstate(invalid="ignore"):
+            out[k] = (v * w).sum(1) / w.sum(1)
+    return out
+
+
 def ci95(values: np.ndarray) -> list[float]:
     """``[lo, hi]``: the 2.5 / 97.5 % quantiles of the finite resampled values (NaN if none)."""
     v = np.asarray(values, dtype=np.float64)
@@ -68,4 +133,14 @@ def paired(a: float, b: float, boot_a: np.ndarray, boot_b: np.ndarray, lower: bo
     return {"held": held, "diff": diff if np.isfinite(diff) else float("nan"), "ci95": [lo, hi]}
 
 
-__all__ = ["N_BOOT", "bootstrap", "ci95", "paired", "resample_counts"]
+__all__ = [
+    "N_BOOT",
+    "bootstrap",
+    "ci95",
+    "paired",
+    "ratio_bootstrap",
+    "ratio_table",
+    "ratio_value",
+    "resample_counts",
+    "resample_plan",
+]

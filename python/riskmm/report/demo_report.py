@@ -39,17 +39,33 @@ class Claim:
         return f"{self.a} {self.metric} {rel} {rhs}"
 
 
-#: The orderings the demo checks (issue 15's goals), in report order.
+#: The orderings the demo checks (issue 20's goals), in report order. Key form (DESIGN §7):
+#: "<row> <metric> <|> [<k> x ]<row>".
 CLAIMS = (
     Claim("riskmm", "ade", "cnn_planner", lower=True),
     Claim("riskmm", "ade", "cnn_residual", lower=True),
-    Claim("riskmm", "ade", "constant_velocity", lower=True, scale=0.75),
+    Claim("riskmm", "ade", "ego_only", lower=True),
+    Claim("riskmm", "ade", "route_cv", lower=True),
+    Claim("riskmm", "ade", "constant_velocity", lower=True),
+    Claim("riskmm_mean_map", "ade", "riskmm", lower=False),
+    Claim("riskmm_mean_map", "ade", "riskmm", lower=False, scale=1.1),
+    Claim("riskmm", "risk_lift", "riskmm_mean_map", lower=False, scale=2.0),
     Claim("riskmm_star", "cr", "riskmm", lower=True),
+    Claim("riskmm_star", "ade", "riskmm", lower=True, scale=1.05),
     Claim("riskmm", "ap@0.5", "ego_only", lower=False),
     Claim("riskmm", "epa", "ego_only", lower=False),
-    Claim("riskmm", "risk_lift", None, lower=False, const=3.0),
-    Claim("riskmm_uniform_map", "ade", "riskmm", lower=False, scale=1.1),
 )
+#: report metric name -> the accumulator's ratio key (riskmm.metrics.MetricAccumulator.ratio):
+#: the metrics whose intervals come from the bootstrap over scenes and seeds together.
+ACC_KEY = {
+    "ade": "ade",
+    "cr": "cr",
+    "box_collision_rate": "box_cr",
+    "cr_gt": "cr_gt",
+    "epa": "epa",
+    "risk_lift": "risk_lift",
+    "risk_entropy": "risk_entropy",
+}
 
 
 def decide(claim: Claim, rows: dict, boots: dict, n_scenes: int | None = None) -> dict:
@@ -105,65 +121,96 @@ def _ci_table(rep: dict, metrics) -> str:
     return "\n".join(lines)
 
 
-def report_md(rep: dict, metrics, markdown_table) -> str:
-    st = rep["settings"]
-    rows = rep["rows"]
-    all_metrics = [*metrics, "risk_lift", "risk_entropy"]
+def _seed_table(rep: dict) -> list[str]:
+    seeds = rep["settings"]["planner_seeds"]
     lines = [
-        "# riskmm demo report",
-        "",
-        f"{'Quick (CI) run' if st['quick'] else 'Full demo run'}: {st['synth']['scenes']} "
-        f"synthetic scenes ({st['train_samples']} train / {st['test_samples']} test samples "
-        f"from {st['test_scenes']} test scenes), {st['steps'][0]} stage-1 + {st['steps'][1]} "
-        "stage-2 optimiser steps, shipped `demo` config"
-        + (f" with {', '.join(st['overrides'])}" if st["overrides"] else "")
-        + f". Total time {rep['timing_s']['total']:.0f} s.",
-        "",
-        "Switches of the `demo` config (the `paper` config keeps the paper's method: all off): "
-        + ", ".join(f"`{k}={v}`" for k, v in st["levers"].items())
-        + ".",
-        "",
-        "## Results on the held-out test split",
-        "",
-        markdown_table(rows, all_metrics),
-        "",
-        "Rows: `riskmm` (cooperative fusion, risk map, learned MPC), `riskmm_star` (RiskMM*: the "
-        "same with the collision penalty, Table I), `ego_only` (the ego's LiDAR alone, "
-        "`model.fusion=none`), `cnn_planner` (Table II: the plan regressed directly from F_p, "
-        "no risk map, no MPC), `cnn_residual` (a CNN correcting the constant-velocity rollout), "
-        "`constant_velocity` (the ego keeps its speed and heading) and `gt_trajectory` (the "
-        "recorded human path; the paper quotes its CR as 0.142). The planner rows (riskmm, "
-        "riskmm_star, cnn_planner, cnn_residual) share one frozen perception (riskmm's stage 1), "
-        "so their AP / EPA are the same by construction (and their latency, the planning stage "
-        "alone, is not reported). Every planner (MPC and CNNs alike) reads the route command, "
-        "derived from the recorded future's end point as nuScenes planners do; constant "
-        "velocity does not. AP and EPA: higher is better; ADE (m) "
-        "and the collision rates: lower is better. `risk_lift`: the ego risk map's mass on the "
-        "cells of the road users near its path relative to a uniform map (1 = uniform); "
-        "`risk_entropy` (1 = uniform).",
-        "",
-        f"95 % intervals ({st['bootstrap_resamples']} bootstrap resamples of the "
-        f"{st['test_scenes']} test scenes):",
-        "",
-        _ci_table(rep, all_metrics),
-        "",
-        "## Expected orderings (paired bootstrap of the difference)",
-        "",
-        "| claim | difference | 95 % interval | verdict |",
-        "|---|---|---|---|",
+        "| row | " + " | ".join(f"seed {s}: ADE / CR" for s in seeds) + " |",
+        "|---" * (len(seeds) + 1) + "|",
     ]
+    for name, per in rep["seeds"].items():
+        cells = [
+            f"{_num(per.get(str(s), {}).get('ade'))} / {_num(per.get(str(s), {}).get('cr'))}"
+            for s in seeds
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _orderings(rep: dict) -> list[str]:
+    lines = ["| claim | difference | 95 % interval | verdict |", "|---|---|---|---|"]
     for k, v in rep["ordering"].items():
         verdict = "**held**" if v["held"] else "not shown"
         lines.append(
             f"| {k} | {_num(v['diff'])} | [{_num(v['ci95'][0])}, {_num(v['ci95'][1])}] "
             f"| {verdict} |"
         )
-    ab = rep["ablation"]["uniform_risk_map"]
-    lines += [
+    return lines
+
+
+def report_md(rep: dict, metrics, markdown_table) -> str:
+    st = rep["settings"]
+    rows = rep["rows"]
+    all_metrics = [*metrics, "risk_lift", "risk_entropy"]
+    sy = st["synth"]
+    n_scn = sy["scenes"]
+    split = sy["split"]
+    n_val = int(round(split[1] / sum(split) * n_scn))
+    n_test = st["test_scenes"]
+    seeds = st["planner_seeds"]
+    ab, refm = rep["ablation"], rep["reference_maps"]
+    lines = [
+        "# riskmm demo report",
         "",
-        "A claim holds only when the interval of its difference (same resampled scenes for both "
-        "sides) excludes 0; otherwise it is *not shown* by this run, whatever the point values "
-        "say."
+        f"{'Quick (CI) run' if st['quick'] else 'Full demo run'}: {n_scn} synthetic scenes "
+        f"({n_scn - n_val - n_test} train, {n_val} validate, {n_test} test; "
+        f"{st['train_samples']} train / {st['test_samples']} test samples), "
+        f"{st['steps'][0]} stage-1 + {st['steps'][1]} stage-2 optimiser steps, stage 2 of every "
+        f"planner row trained with seeds {', '.join(map(str, seeds))} on one frozen perception, "
+        "shipped `demo` config"
+        + (f" with {', '.join(st['overrides'])}" if st["overrides"] else "")
+        + f". Total time {rep['timing_s']['total']:.0f} s.",
+        "",
+        "The protocol: three splits; every choice behind this run (the `demo` config, its "
+        "levers) was made on the validate split (`benches/planner_levers.py`); the test split "
+        "is read once, here. Rows with seeds report the mean over seeds; every interval of a "
+        "ratio metric (ADE, CR, EPA, risk_lift, …) comes from "
+        f"{st['bootstrap_resamples']} bootstrap resamples drawing the {n_test} test scenes and "
+        f"the {len(seeds)} stage-2 seeds together; AP and the occupancy metrics (one perception "
+        "per row, the same for every seed) from resampling the scenes.",
+        "",
+        "Switches of the `demo` config beyond the paper (the `paper` config keeps them all "
+        "off): " + ", ".join(f"`{k}={v}`" for k, v in st["levers"].items()) + ".",
+        "",
+        "## Results on the held-out test split",
+        "",
+        markdown_table(rows, all_metrics),
+        "",
+        "Rows: `riskmm` (cooperative fusion, risk map, learned MPC), `riskmm_star` (RiskMM*: the "
+        "same with the collision term on what CR counts), `ego_only` (the ego's LiDAR alone, "
+        "`model.fusion=none`, its own perception), `cnn_planner` (Table II: the plan regressed "
+        "directly from F_p, no risk map, no MPC), `cnn_residual` (a CNN correcting the "
+        "constant-velocity rollout); references without learning: `route_cv` (the ego keeps its "
+        "current speed along the centre line of the lane its route command selects), "
+        "`constant_velocity` (it keeps its speed and heading) and `gt_trajectory` (the recorded "
+        "path; the paper quotes its CR as 0.142). riskmm, riskmm_star and the two CNNs plan on "
+        "riskmm's frozen perception, so their AP / EPA / occupancy are the same by construction. "
+        "Every planner reads the route command (left / straight / right from the heading change "
+        "over the next 40 m of the vehicle's recorded path: where it goes, never when). "
+        "`latency_ms`: the full model at batch 1 (perception and planning). AP, EPA: higher is "
+        "better; ADE (m) and the collision rates: lower is better. `risk_lift`: the ego risk "
+        "map's mass on the cells of the road users near its path relative to a uniform map.",
+        "",
+        "95 % intervals:",
+        "",
+        _ci_table(rep, all_metrics),
+        "",
+        "## Expected orderings (paired bootstrap of the difference)",
+        "",
+        *_orderings(rep),
+        "",
+        "A claim holds only when the interval of its difference (the same resampled scenes and "
+        "seeds for both sides) excludes 0; otherwise it is *not shown* by this run, whatever "
+        "the point values say."
         + (
             " This is a quick CI run (a handful of steps): its numbers only show that the "
             "pipeline runs end to end."
@@ -171,28 +218,34 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
             else ""
         ),
         "",
-        f"Does the plan depend on the map? With the ego's learned risk map riskmm's ADE is "
-        f"{_num(ab['ade_learned_map'])} m; with every risk map replaced by the uniform one it "
-        f"is {_num(ab['ade'])} m (95 % interval [{_num(ab['ci95'][0])}, {_num(ab['ci95'][1])}]).",
+        "## Does the plan read the scene through the risk map?",
+        "",
+        "| map | risk_lift | riskmm ADE with it (m) | 95 % interval of that ADE |",
+        "|---|---|---|---|",
+        f"| learned | {_num(rows['riskmm'].get('risk_lift'), 2)} | "
+        f"{_num(rows['riskmm']['ade'])} | "
+        f"[{_num(rep['ci95']['riskmm']['ade'][0])}, {_num(rep['ci95']['riskmm']['ade'][1])}] |",
+        f"| mean learned ego map over the train split | {_num(refm['mean_map']['risk_lift'], 2)} "
+        f"| {_num(ab['mean_map']['ade'])} | [{_num(ab['mean_map']['ci95'][0])}, "
+        f"{_num(ab['mean_map']['ci95'][1])}] |",
+        f"| uniform | 1 | {_num(ab['uniform_risk_map']['ade'])} | "
+        f"[{_num(ab['uniform_risk_map']['ci95'][0])}, "
+        f"{_num(ab['uniform_risk_map']['ci95'][1])}] |",
+        f"| fixed Gaussian 12 m ahead (σ 12 m) | {_num(refm['gaussian']['risk_lift'], 2)} "
+        "| – | – |",
+        "",
+        "The mean map is the best map that ignores the scene (one fixed map, where the learned "
+        "maps usually look); with W_r replaced by it at test time (carried to each vehicle's "
+        "pose) the plan keeps everything but what the map says about this scene. The learned "
+        "map's risk_lift is worth what it adds over the mean map's and the Gaussian's.",
+        "",
+        "## Seeds",
+        "",
+        "Stage 2 of every planner row per seed (the same frozen perception; the seed sets the "
+        "planning stage's initialisation and the batch order), test ADE / CR:",
+        "",
+        *_seed_table(rep),
     ]
-    if rep.get("seeds"):
-        lines += [
-            "",
-            "## Seeds",
-            "",
-            "Stage 2 retrained with other seeds (the same frozen perception; the seed sets the "
-            "planning stage's initialisation and the batch order), test ADE / CR per seed; the "
-            "table above is seed " + str(st["planner_seeds"][0]) + ":",
-            "",
-            "| row | " + " | ".join(f"seed {s}" for s in st["planner_seeds"]) + " |",
-            "|---" * (len(st["planner_seeds"]) + 1) + "|",
-        ]
-        for name, per in rep["seeds"].items():
-            cells = [
-                f"{_num(per.get(str(s), {}).get('ade'))} / {_num(per.get(str(s), {}).get('cr'))}"
-                for s in st["planner_seeds"]
-            ]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     f = rep["figures"]
     lines += [
         "",
@@ -200,9 +253,9 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
         "",
         f"![losses]({f['losses']})",
         "",
-        "Total training loss per optimiser step (log scale); left stage 1 (scenario awareness: "
-        "detection and prediction), right stage 2 (planning, with the perception frozen where "
-        "the config says so), each counted from the stage's first step.",
+        "Total training loss per optimiser step (log scale): the two stage-1 perceptions "
+        "(scenario awareness, and with `model.occupancy_stage=1` occupancy and flow), then stage "
+        "2 of every row's first seed on its frozen perception (the planning stage alone).",
         "",
         "## Interpretation: risk map and plan (paper Fig. 3)",
         "",
@@ -225,24 +278,24 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
     lines += [
         "",
         "The ego's cost map over the 7 MPC steps: the diagonal of Q over the states "
-        "(s longitudinal position, v speed, l lateral offset, φ heading), R over the controls "
+        "(with `model.plan_frame=route`: s the distance along the lane route, v the speed, l the "
+        "offset from the route's centre line, φ the heading relative to it), R over the controls "
         "(a acceleration, δ steering, and their coupling), and the linear terms g and h. With "
-        "the residual cost parametrisation g = −Q (x_cv + Δ): the MPC tracks the constant-"
-        "velocity state shifted by the learned Δ, so g[s] less negative than −Q[s]·v0·t means "
-        "the plan falls behind constant velocity (the planner brakes).",
+        "the residual cost parametrisation g = −Q (x_cv + Δ): the MPC tracks the route-following "
+        "constant-speed state shifted by the learned Δ, so g[s] less negative than −Q[s]·v0·t "
+        "means the plan falls behind keeping the speed (the planner brakes).",
         "",
         "## Robustness (paper Fig. 5)",
         "",
         f"![robustness]({f['robustness']})",
         "",
-        f"AP@0.5, AP@0.7, EPA, ADE and CR of riskmm and ego_only on {st.get('sweep_samples')} "
-        "test samples as one perturbation grows at a time (x = 0 is the clean data): Gaussian "
-        "position noise and heading noise on the other agents' shared poses, and communication "
-        "delay (the test scenes carry their raw 10 Hz frames, so each delay selects the frame "
-        "sent that long ago). ego_only reads the ego's "
-        "own LiDAR alone: pose noise cannot reach it, so on those axes its curve is its clean "
-        "value (dashed); on the delay axis it is evaluated, since a delay changes which agents "
-        "contribute labels. Where riskmm falls below ego_only, cooperation no longer pays.",
+        f"AP@0.5, AP@0.7, EPA, ADE and CR of riskmm and ego_only (first seed) on "
+        f"{st.get('sweep_samples')} test samples as one perturbation grows at a time (x = 0 is "
+        "the clean data): Gaussian position noise and heading noise on the other agents' shared "
+        "poses, and communication delay (the test scenes carry their raw 10 Hz frames, so each "
+        "delay selects the frame sent that long ago). ego_only reads the ego's own LiDAR alone: "
+        "pose noise cannot reach it, so on those axes its curve is its clean value (dashed); on "
+        "the delay axis it is evaluated, since a delay changes which agents contribute labels.",
         "",
         "## Timing (s)",
         "",
@@ -253,4 +306,4 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["CLAIMS", "Claim", "decide", "expected_orderings", "report_md"]
+__all__ = ["ACC_KEY", "CLAIMS", "Claim", "decide", "expected_orderings", "report_md"]
