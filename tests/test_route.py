@@ -137,6 +137,22 @@ def test_a_car_waiting_at_the_stop_line_before_a_left_turn_is_told_left(waiting_
     assert waiting >= 5
 
 
+def test_speed_and_acceleration_are_exact_under_constant_acceleration(waiting_root):
+    """The second-order backward differences of the key-frame positions (DESIGN §5): exact for
+    CAV 1 accelerating at 2 m/s² on the straight before the stop line."""
+    ds = V2XSampleDataset(waiting_root, "train", CFG, index_cache=False)
+    got = {}
+    for i in range(len(ds)):
+        s = ds[i]
+        if s["ego_id"] == 1:
+            got[round(s["timestamp"] * 0.1, 1)] = (
+                float(s["veh_speed"][0]),
+                float(s["veh_accel"][0]),
+            )
+    assert got[4.5] == pytest.approx((ACC * 1.5, ACC), abs=1e-4)  # s = (t - 3)², t = 3.5 .. 4.5
+    assert got[2.0] == pytest.approx((0.0, 0.0), abs=1e-6)  # waiting
+
+
 def test_the_command_reads_the_path_not_the_clock():
     # the same path driven early or late gives the same command
     s = np.linspace(0.0, 50.0, 60)

@@ -53,6 +53,7 @@ SCHEMA: dict[str, tuple[str, str, str]] = {
     "veh_pose": ("float32", "[V, 3] x, y, yaw at t, ego frame", "pad:veh"),
     "veh_size": ("float32", "[V, 2] length, width", "pad:veh"),
     "veh_speed": ("float32", "[V] m/s", "pad:veh"),
+    "veh_accel": ("float32", "[V] m/s², along its heading", "pad:veh"),
     "veh_speed_valid": ("bool", "[V]", "pad:veh"),
     "veh_future": ("float32", "[V, F, 3] x, y, yaw in the vehicle's own frame at t", "pad:veh"),
     "veh_future_valid": ("bool", "[V, F]", "pad:veh"),

@@ -255,6 +255,9 @@ class ModelConfig:
     # (train.freeze_perception) includes them and stage 2 trains the risk map and the cost map
     # alone on the cached F_p and F_p' (a stage-2 step then costs the planning stage only).
     occupancy_stage: int = 2
+    # Every planner also reads each vehicle's current acceleration along its heading (the
+    # sample's veh_accel, from its last three key frames) beside its speed.
+    accel_input: bool = False
 
     def __post_init__(self):
         if self.fusion not in FUSION_KINDS:

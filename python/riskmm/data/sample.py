@@ -43,6 +43,8 @@ Planner (the ego at index 0, then every GT vehicle / truck of ``gt_ids``, in tha
     exact under constant acceleration; the first-order one from the previous key frame when the
     one before is missing, else the displacement to the next key frame; key frames only, so a
     scene stored with raw 10 Hz frames gives the same inputs; ``veh_speed_valid [V]`` bool),
+    ``veh_accel [V]`` (m/s² along its heading, ``(p_t − 2 p_{t−1} + p_{t−2}) / (0.5 s)²``; 0
+    without the two previous key frames),
     ``veh_future [V, F, 3]`` (x, y, yaw in the vehicle's own frame at t: x forward along its
     heading),
     ``veh_future_valid [V, F]`` bool; ``veh_command [V, 3]`` float32 one-hot (left, straight,
@@ -611,6 +613,7 @@ class V2XSampleDataset(Dataset):
         poses = np.zeros((n_v, n_f + 1, 3))
         valid = np.zeros((n_v, n_f + 1), bool)
         speed = np.zeros(n_v)
+        accel = np.zeros(n_v)
         speed_valid = np.zeros(n_v, bool)
         for vi in range(n_v):
             for k, ts in enumerate(gt.times):
@@ -627,6 +630,8 @@ class V2XSampleDataset(Dataset):
                 if p2 is not None:  # second order: (3 p_t - 4 p_t-1 + p_t-2) / (2 dt)
                     d2 = 3.0 * p0[:2] - 4.0 * pk[:2] + p2[:2]
                     speed[vi] = float(d2 @ heading) / (2.0 * abs(dt) * RAW_DT)
+                    dd = p0[:2] - 2.0 * pk[:2] + p2[:2]  # (p_t - 2 p_t-1 + p_t-2) / dt²
+                    accel[vi] = float(dd @ heading) / (abs(dt) * RAW_DT) ** 2
                 speed_valid[vi] = True
         future = to_local_xy_yaw(poses[:, 1:], poses[:, :1]) * valid[:, 1:, None]
         size = np.array(
@@ -656,6 +661,7 @@ class V2XSampleDataset(Dataset):
             pose=to_local_xy_yaw(poses[:, 0], _planar(agents.ego_to_world)),
             size=size,
             speed=speed,
+            accel=accel,
             speed_valid=speed_valid,
             future=future,
             future_valid=valid[:, 1:],
@@ -780,13 +786,15 @@ class _Rasters:
 @dataclass
 class _Planner:
     """Stage 5 (V vehicles, ego first): ``pose [V, 3]`` (ego frame), ``size [V, 2]``, ``speed
-    [V]``, ``speed_valid [V]``, ``future [V, F, 3]`` (own frame at t), ``future_valid [V, F]``,
-    ``command [V, 3]`` one-hot, ``route [V, P, 3]`` (own frame), ``route_on_lane [V]``."""
+    [V]``, ``accel [V]``, ``speed_valid [V]``, ``future [V, F, 3]`` (own frame at t),
+    ``future_valid [V, F]``, ``command [V, 3]`` one-hot, ``route [V, P, 3]`` (own frame),
+    ``route_on_lane [V]``."""
 
     ids: list[int]
     pose: np.ndarray
     size: np.ndarray
     speed: np.ndarray
+    accel: np.ndarray
     speed_valid: np.ndarray
     future: np.ndarray
     future_valid: np.ndarray
@@ -856,6 +864,7 @@ def _as_tensors(meta, agents, lidar, gt, rasters, planner, map_cells) -> dict:
         "veh_pose": f32(planner.pose),
         "veh_size": f32(planner.size),
         "veh_speed": f32(planner.speed),
+        "veh_accel": f32(planner.accel),
         "veh_speed_valid": b(planner.speed_valid),
         "veh_future": f32(planner.future),
         "veh_future_valid": b(planner.future_valid),

@@ -19,7 +19,8 @@ Batch keys (B samples, A agents padded, T_h history frames, G GT boxes, V vehicl
     gt_future [B, G, 6, 2], gt_future_yaw [B, G, 6], gt_future_valid [B, G, 6], gt_mask [B, G],
     occupancy [B, 7, H, W], flow [B, 6, H, W, 2],
     veh_ids [B, V], veh_is_ego [B, V], veh_pose [B, V, 3], veh_size [B, V, 2], veh_speed [B, V],
-    veh_speed_valid [B, V], veh_future [B, V, 6, 3], veh_future_valid [B, V, 6], veh_mask [B, V],
+    veh_accel [B, V] (0), veh_speed_valid [B, V], veh_future [B, V, 6, 3],
+    veh_future_valid [B, V, 6], veh_mask [B, V],
     veh_command [B, V, 3] (all "straight"), veh_route [B, V, 81, 3] (the line ahead),
     veh_route_on_lane [B, V],
     and the meta lists index, scenario, split, ego_id, timestamp.
@@ -93,6 +94,7 @@ def toy_batch(
         "veh_pose": np.zeros((b_n, v_n, 3), f32),
         "veh_size": np.zeros((b_n, v_n, 2), f32),
         "veh_speed": np.zeros((b_n, v_n), f32),
+        "veh_accel": np.zeros((b_n, v_n), f32),  # constant speeds
         "veh_future": np.zeros((b_n, v_n, tf, 3), f32),
         "veh_command": np.zeros((b_n, v_n, 3), f32),
         "veh_route": np.zeros((b_n, v_n, ROUTE_POINTS, 3), f32),

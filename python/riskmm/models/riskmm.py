@@ -78,12 +78,14 @@ def check_grids(config: ModelConfig, data: SampleConfig) -> None:
 
 
 def context_width(cfg: ModelConfig) -> int:
-    """Width of the per-vehicle context the planner reads besides F_r: the speed (/10 m/s) and,
-    with ``route_command``, the command (one-hot). 0 in the paper's configuration (no lever on),
-    where the cost map reads F_r alone."""
-    if not (cfg.route_command or cfg.risk_geometry or cfg.cost_param == "residual"):
+    """Width of the per-vehicle context the planner reads besides F_r: the speed (/10 m/s), with
+    ``accel_input`` the acceleration (/4 m/s²) and with ``route_command`` the command (one-hot).
+    0 in the paper's configuration (no lever on), where the cost map reads F_r alone."""
+    if not (
+        cfg.route_command or cfg.risk_geometry or cfg.cost_param == "residual" or cfg.accel_input
+    ):
         return 0
-    return 1 + (3 if cfg.route_command else 0)
+    return 1 + (1 if cfg.accel_input else 0) + (3 if cfg.route_command else 0)
 
 
 def build_planner(
@@ -121,7 +123,7 @@ def build_planner(
             grid,
             steps=future,
             residual=cfg.planner == "cnn_residual",
-            extra=3 if cfg.route_command else 0,
+            extra=context - 1 if context else 0,  # the context without the speed
         )
         return None, None, cnn
     if cfg.planner == "modular":
@@ -207,6 +209,8 @@ class RiskMM(nn.Module):
         if not self.context_width:
             return None
         parts = [batch["veh_speed"][..., None] / 10.0]
+        if self.config.accel_input:
+            parts.append(batch["veh_accel"][..., None] / 4.0)
         if self.config.route_command:
             if "veh_command" not in batch:
                 raise ValueError(
