@@ -3,7 +3,7 @@
 Usage: ``python tests/_riskmm_standin_cli.py [--slow S] [--pause-at N FILE] [--save-params
 PREFIX] [--exit-file PREFIX] <riskmm args>``. ``--pause-at``: the N-th training forward waits until
 FILE exists (``StandIn.pause_at``). ``--save-params`` (train only) trains through
-:func:`riskmm.train.train` and saves each process's final parameters to ``PREFIX<rank>.pt`` (the
+:func:`riskmm.engine.train` and saves each process's final parameters to ``PREFIX<rank>.pt`` (the
 DDP tests compare them). ``--exit-file``: each process writes how it ended (``exit <code>`` or
 ``raised <type>: <first line>``) to ``PREFIX<rank>`` (the failure tests read them).
 """
@@ -51,7 +51,7 @@ def run(argv: list[str], save: str | None) -> int:
     if save is None:
         return int(args.handler(args, model_factory=standin_factory) or 0)
     from riskmm.config import load_config
-    from riskmm.train import setup_distributed, train
+    from riskmm.engine import setup_distributed, train
 
     dist = setup_distributed("cpu")
     res = train(

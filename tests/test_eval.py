@@ -16,11 +16,14 @@ import riskmm
 from _standin import standin_factory
 from _tiny_data import tiny_synth
 from riskmm.cli import build_parser
+from riskmm.cli.eval import run_cli
 from riskmm.config import load_config
 from riskmm.data import toy_batch
-from riskmm.evaluate import METRICS, evaluate, markdown_table, plot_sweep, run_cli, sweep
-from riskmm.train import EXIT_BAD_INPUT, train
-from riskmm.viz import render
+from riskmm.engine import evaluate, sweep, train
+from riskmm.engine.evaluation import METRICS
+from riskmm.errors import EXIT_BAD_INPUT
+from riskmm.report.figures import plot_sweep, render
+from riskmm.report.tables import markdown_table
 
 HERE = Path(__file__).parent
 

@@ -39,7 +39,18 @@ def test_config_loads_neither_the_data_code_nor_the_extension_nor_torch():
 
 def test_evaluation_imports_nothing_from_the_training_loop():
     mods = _modules_after("import riskmm.engine.evaluation, riskmm.report.figures")
-    assert "riskmm.engine.loop" not in mods and "riskmm.train" not in mods
+    assert "riskmm.engine.loop" not in mods
+
+
+def test_the_old_re_export_modules_are_gone():
+    """Issue 22: riskmm.train / riskmm.evaluate / riskmm.viz re-exported names nobody outside
+    used (0.1.0, unreleased); the CLI alone imports riskmm.cli, and riskmm.demo does not."""
+    import importlib.util
+
+    for name in ("riskmm.train", "riskmm.evaluate", "riskmm.viz"):
+        assert importlib.util.find_spec(name) is None, name
+    mods = _modules_after("import riskmm.demo")
+    assert not {m for m in mods if m.startswith("riskmm.cli")}
 
 
 def _model(overrides=()):

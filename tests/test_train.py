@@ -21,16 +21,12 @@ import riskmm
 from _standin import standin_factory
 from _tiny_data import tiny_synth
 from riskmm.cli import build_parser
+from riskmm.cli.train import run_cli
 from riskmm.config import load_config
-from riskmm.train import (
-    EXIT_INTERRUPTED,
-    EXIT_NON_FINITE,
-    cosine_lr,
-    epoch_batches,
-    load_checkpoint,
-    run_cli,
-    stage_plan,
-)
+from riskmm.engine import load_checkpoint
+from riskmm.engine.loop import cosine_lr, stage_plan
+from riskmm.engine.source import epoch_batches
+from riskmm.errors import EXIT_INTERRUPTED, EXIT_NON_FINITE
 
 HERE = Path(__file__).parent
 RISKMM_ROOT = str(Path(riskmm.__file__).resolve().parent.parent)
@@ -485,8 +481,9 @@ REAL = [
 
 
 def test_real_model_sigterm_then_resume_equals_the_uninterrupted_run(data, tmp_path):
+    from riskmm.engine import train
+    from riskmm.errors import Interrupted
     from riskmm.models import build_model
-    from riskmm.train import Interrupted, train
 
     cfg = load_config("demo", REAL)
     full = tmp_path / "full"
@@ -550,7 +547,7 @@ def test_real_model_divergence_in_stage_2_exits_3(data, tmp_path, capsys):
     assert run_cli(args) == EXIT_NON_FINITE
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "non-finite" in err[0]
-    from riskmm.train import model_from_checkpoint
+    from riskmm.engine.checkpoint import model_from_checkpoint
 
     model, _, ck = model_from_checkpoint(run / "checkpoints" / "last.pt")
     assert ck["step"] < 3

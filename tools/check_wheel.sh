@@ -2,8 +2,9 @@
 # Checks a built wheel the way a GPU cluster sees it: a fresh venv, no cargo/rustc on PATH, the
 # wheel installed offline with --no-deps, then one op of each family run through the installed
 # package (never this checkout's python/ tree nor another installed riskmm).
-# The venv reuses the interpreter's installed torch/numpy (--system-site-packages), so nothing is
-# downloaded; those must be importable by $PYTHON.
+# The venv reuses the calling interpreter's installed torch/numpy (its site-packages, through a
+# .pth file: tools/_venv.sh, which also works when $PYTHON is itself a virtual environment's), so
+# nothing is downloaded; those must be importable by $PYTHON.
 # Usage: tools/check_wheel.sh [WHEEL]   (default: the one dist/riskmm-*.whl)
 # Prints "PASS check_wheel: ..." and exits 0, or exits non-zero.
 set -euo pipefail
@@ -41,7 +42,9 @@ for d in "${dirs[@]}"; do
     [[ -z $d || $d == */.cargo/bin || -x $d/cargo || -x $d/rustc ]] && continue
     clean_path="${clean_path:+$clean_path:}$d"
 done
-"$py" -m venv --system-site-packages "$venv"
+# shellcheck source=tools/_venv.sh
+source "$repo/tools/_venv.sh"
+make_check_venv "$py" "$venv"
 export PATH="$venv/bin:$clean_path" VIRTUAL_ENV="$venv"
 unset CARGO CARGO_HOME RUSTC RUSTUP_HOME RUSTUP_TOOLCHAIN
 hash -r
@@ -53,6 +56,7 @@ echo "== no cargo/rustc on PATH; venv $venv ($("$venv/bin/python" --version))"
 # Run from an empty directory with -I (no cwd / PYTHONPATH / user site on sys.path).
 cd "$work"
 "$venv/bin/python" -I -m pip install -q --no-deps --no-index --ignore-installed "$wheel"
+"$venv/bin/python" -I -c 'import numpy, torch' || fail "the venv cannot see $py's numpy / torch"
 
 "$venv/bin/python" -I - "$wheel" <<'EOF'
 import math
