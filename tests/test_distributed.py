@@ -184,3 +184,34 @@ def test_an_exception_on_one_process_stops_every_process(data, tmp_path, launche
     assert end[1].startswith(f"raised RuntimeError: {injected}"), end
     assert end[0].startswith("raised PeerFailure: process 1 of 2 failed: RuntimeError: "), end
     assert injected in end[0]
+
+
+def test_averaged_gradients_keep_their_parameters_layout(tmp_path):
+    """Issue 22: the backbone's channels_last weights must get channels_last gradients back from
+    the all-reduce (the fused AdamW needs equal strides), and the values must be the mean of the
+    two ranks' gradients."""
+    port = _free_port()
+    env = {**ENV, "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+    out = str(tmp_path / "g")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(HERE / "_grad_layout.py"), out],
+            env={**env, "RANK": str(r), "LOCAL_RANK": str(r), "LOCAL_WORLD_SIZE": "2"},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for r in range(2)
+    ]
+    for p in procs:
+        text, _ = p.communicate(timeout=240)
+        assert p.returncode == 0, text
+    res = [json.loads(Path(f"{out}{r}.json").read_text()) for r in range(2)]
+    assert res[0]["channels_last"], "the premise: the backbone has channels_last weights"
+    assert res[0]["bad"] == [] and res[1]["bad"] == [], res[0]["bad"] or res[1]["bad"]
+    avg = [torch.load(f"{out}{r}.pt") for r in range(2)]
+    own = [torch.load(f"{out}{r}_own.pt") for r in range(2)]
+    for name in avg[0]:
+        want = (own[0][name] + own[1][name]) / 2
+        torch.testing.assert_close(avg[0][name], want)
+        torch.testing.assert_close(avg[1][name], want)

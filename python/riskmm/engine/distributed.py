@@ -141,7 +141,9 @@ def average_gradients(params: Sequence[nn.Parameter], dist: Dist, failed: bool =
         return failed
     dtype = params[0].dtype if params else torch.float32
     flat = [
-        p.grad.reshape(-1) if exists(p.grad) and not failed else p.new_zeros(p.numel())
+        _in_memory_order(p.grad, p).reshape(-1)
+        if exists(p.grad) and not failed
+        else p.new_zeros(p.numel())
         for p in params
     ]
     flags = [exists(p.grad) and not failed for p in params] + [failed]
@@ -154,9 +156,22 @@ def average_gradients(params: Sequence[nn.Parameter], dist: Dist, failed: bool =
     for i, p in enumerate(params):
         n = p.numel()
         if seen[i] > 0:
-            p.grad = (buf[offset : offset + n] / dist.world).view_as(p).clone()
+            # Written into a gradient in the parameter's own layout (its strides: channels_last
+            # weights keep channels_last gradients, which the fused optimisers require).
+            if not exists(p.grad) or p.grad.stride() != p.stride():
+                p.grad = torch.empty_like(p, memory_format=torch.preserve_format)
+            view = _in_memory_order(p.grad, p)
+            view.copy_(buf[offset : offset + n].view(view.shape)).div_(dist.world)
         offset += n
     return False
+
+
+def _in_memory_order(t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``t`` with its dimensions permuted into the memory order of ``like`` (largest stride
+    first): for a ``t`` laid out as ``like`` the result is contiguous, so flattening it is a view
+    and writing into it writes ``t`` itself."""
+    order = sorted(range(like.dim()), key=lambda d: (-like.stride(d), d))
+    return t.permute(order)
 
 
 def broadcast_parameters(model: nn.Module, dist: Dist) -> None:

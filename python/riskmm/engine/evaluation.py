@@ -185,8 +185,6 @@ def gaussian_map(grid, ahead: float = 12.0, sigma: float = 12.0) -> torch.Tensor
 
 
 def _new_accumulator(cfg: Config):
-    from riskmm.metrics import MetricAccumulator
-
     return MetricAccumulator(epa_score_threshold=cfg.model.score_threshold, dt=_DT)
 
 
@@ -204,6 +202,55 @@ class _Tee:
         return call
 
 
+class _Accumulators:
+    """What one evaluation gathers: per kind (``model``, ``cv`` = constant velocity, ``route_cv``,
+    and ``map:<name>`` per reference map) one accumulator over the split and one per scene, the
+    bits received per frame, the per-batch latencies and the MPC failures."""
+
+    def __init__(self, cfg: Config, kinds: Sequence[str]):
+        self.cfg, self.kinds = cfg, tuple(kinds)
+        self.split = {k: _new_accumulator(cfg) for k in self.kinds}
+        self.scenes: dict[str, dict[str, MetricAccumulator]] = {}
+        self.bits: list[float] = []
+        self.latency: list[float] = []
+        self.mpc_failures = 0.0
+        self.has_risk = False  # some sample's risk map was measured
+        self.ref_maps: dict = {}
+
+    def tees(self, scene: str) -> dict[str, _Tee]:
+        """Per kind, the split's and ``scene``'s accumulators together."""
+        if scene not in self.scenes:
+            self.scenes[scene] = {k: _new_accumulator(self.cfg) for k in self.kinds}
+        return {k: _Tee(self.split[k], self.scenes[scene][k]) for k in self.kinds}
+
+    def scene_accs(self, kind: str, order: Sequence[str]) -> list[MetricAccumulator]:
+        """The scenes' accumulators of ``kind`` in ``order`` (an empty one for a scene that has
+        none, e.g. no risk map sample)."""
+        return [
+            self.scenes[s][kind] if s in self.scenes else _new_accumulator(self.cfg) for s in order
+        ]
+
+    @classmethod
+    def merged(cls, parts: Sequence[_Accumulators]) -> _Accumulators:
+        """One process's view of the whole split from every process's share (ranks in order)."""
+        out = cls(parts[0].cfg, parts[0].kinds)
+        out.split = {k: MetricAccumulator.merged([p.split[k] for p in parts]) for k in out.kinds}
+        names = sorted({s for p in parts for s in p.scenes})
+        out.scenes = {
+            s: {
+                k: MetricAccumulator.merged([p.scenes[s][k] for p in parts if s in p.scenes])
+                for k in out.kinds
+            }
+            for s in names
+        }
+        out.bits = [b for p in parts for b in p.bits]
+        out.latency = [t for p in parts for t in p.latency]
+        out.mpc_failures = sum(p.mpc_failures for p in parts)
+        out.has_risk = any(p.has_risk for p in parts)
+        out.ref_maps = parts[0].ref_maps
+        return out
+
+
 @torch.no_grad()
 def evaluate(
     model: nn.Module,
@@ -215,15 +262,18 @@ def evaluate(
     desc: str = "eval",
     n_boot: int = N_BOOT,
     boot_seed: int = 0,
-    risk_override: str | None = None,
+    risk_override=None,
     perception: dict | None = None,
     batch_size: int = 1,
     reference_maps: dict[str, torch.Tensor] | None = None,
+    dist=None,
 ) -> dict:
     """Every metric (module docstring) of ``model`` on the samples of ``source``, with 95 %
     bootstrap intervals over the test scenes (``n_boot`` resamples, seed ``boot_seed``; 0
-    disables them). ``risk_override="uniform"`` evaluates the model with its risk map replaced by
-    the uniform one (the ablation "does the plan depend on the map?").
+    disables them). ``risk_override``: ``"uniform"`` evaluates the model with its risk map
+    replaced by the uniform one, a map tensor ``[H·W]`` with it replaced by that fixed map
+    (``RiskMap.override``; the ablations "does the plan depend on / read the scene through the
+    map?").
 
     ``perception``: a dict (filled on first use) from the samples of a batch (scenario, ego,
     timestamp) to the model's perception outputs (:func:`perception_outputs`),
@@ -242,10 +292,14 @@ def evaluate(
     ``risk_lift`` that map scores on the same samples' conflict cells, in ``result
     ["reference_maps"][name]`` (with ``ci95``; its resamples under ``result["bootstrap"]
     ["reference_maps"]``, paired with the model's) — what a map that ignores the scene gets
-    (DESIGN §4)."""
+    (DESIGN §4).
+
+    ``dist``: a :class:`riskmm.engine.distributed.Dist` of a torchrun job: every process
+    evaluates its share of the batches (batch i on process i mod world) and every process gets
+    the whole split's result (the processes' accumulators gathered and merged), so validation
+    during training keeps every rank busy instead of waiting in a collective."""
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size: must be an int >= 1, got {batch_size!r}")
-
     device = torch.device(device)
     model.eval()
     risk_map = getattr(model, "risk_map", None)
@@ -255,32 +309,23 @@ def evaluate(
     if risk_map is not None:
         risk_map.override = risk_override
     try:
-        return _evaluate(
-            model,
-            source,
-            cfg,
-            device,
-            progress,
-            desc,
-            n_boot,
-            boot_seed,
-            perception,
-            batch_size,
-            reference_maps or {},
+        ref_maps = reference_maps or {}
+        accs = _accumulate(
+            model, source, cfg, device, progress, desc, perception, batch_size, ref_maps, dist
         )
+        return _result(accs, cfg, model, device, n_boot, boot_seed, perception, batch_size)
     finally:
         if risk_map is not None:
             risk_map.override = old_override
 
 
-def _evaluate(
-    model, source, cfg, device, progress, desc, n_boot, boot_seed, perception, batch_size, ref_maps
-) -> dict:
+def _accumulate(
+    model, source, cfg, device, progress, desc, perception, batch_size, ref_maps, dist
+) -> _Accumulators:
+    """Runs the model over ``source`` (this process's share of the batches) and feeds every
+    metric's accumulators; under torchrun, returns every process's shares merged."""
     from tqdm import tqdm
 
-    from riskmm.metrics import risk as risk_metrics
-
-    risk_map = getattr(model, "risk_map", None)
     if perception is not None:
         fp = perception_fingerprint(model)
         if perception.setdefault("__perception__", fp) != fp:
@@ -288,209 +333,224 @@ def _evaluate(
                 "perception: cached under another perception (share it only between models that "
                 "froze the same stage-1 weights)"
             )
-    acc_all = _new_accumulator(cfg)
-    cv_all = _new_accumulator(cfg)
-    rcv_all = _new_accumulator(cfg)
-    # scenario -> (model's, constant velocity's, route_cv's) accumulators
-    scenes: dict[str, tuple] = {}
-    ref_all = {name: _new_accumulator(cfg) for name in ref_maps}
-    ref_scenes: dict[str, dict] = {name: {} for name in ref_maps}  # name -> scenario -> acc
-    bits, latency = [], []
-    mpc_failures = 0.0
-    starts = range(0, len(source), batch_size)
+    accs = _Accumulators(cfg, ("model", "cv", "route_cv", *(f"map:{n}" for n in ref_maps)))
+    accs.ref_maps = ref_maps
+    rank, world = (dist.rank, dist.world) if dist is not None and dist.active else (0, 1)
+    starts = list(range(0, len(source), batch_size))[rank::world]
     for start in tqdm(starts, desc=desc, unit="batch", disable=not progress):
         idx = list(range(start, min(start + batch_size, len(source))))
         batch = to_device(source.batch(idx), device)
-        accs, cvs, rcvs = [], [], []  # per sample: the split's accumulator and its scene's
-        for b in range(len(idx)):
-            scene = str(batch["scenario"][b])
-            if scene not in scenes:
-                scenes[scene] = tuple(_new_accumulator(cfg) for _ in range(3))
-            accs.append(_Tee(acc_all, scenes[scene][0]))
-            cvs.append(_Tee(cv_all, scenes[scene][1]))
-            rcvs.append(_Tee(rcv_all, scenes[scene][2]))
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        t0 = time.perf_counter()
+        tees = [accs.tees(str(s)) for s in batch["scenario"]]
+        outputs, dets = _forward(model, batch, perception, device, accs)
+        _add_detections(tees, dets, batch, cfg)
+        _add_occupancy(tees, outputs, batch)
+        _add_planning(tees, outputs, batch, cfg)
+        accs.has_risk |= _add_risk(tees, outputs, batch, getattr(model, "risk_map", None), ref_maps)
+        accs.bits.extend(_bits(outputs, batch, cfg, len(idx)))
+    if world > 1:
+        import torch.distributed as td
+
+        parts: list = [None] * world
+        td.all_gather_object(parts, accs)
+        accs = _Accumulators.merged(parts)
+    return accs
+
+
+def _forward(model, batch, perception, device, accs: _Accumulators):
+    """Stage 2 of ``model`` on ``batch`` (the shared perception when given), timed: ``(outputs,
+    detections)``."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    if perception is None:
+        outputs = model(batch, stage=2)
+    else:
         key = tuple(zip(batch["scenario"], batch["ego_id"], batch["timestamp"], strict=True))
-        if perception is None:
-            outputs = model(batch, stage=2)
-        else:
-            if key not in perception:
-                perception[key] = perception_outputs(model, batch)
-                t0 = time.perf_counter()  # the perception is shared: time the planning stage
-            outputs = model(batch, stage=2, features=perception[key])
-        dets = model.detect(outputs)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        latency.append(1000.0 * (time.perf_counter() - t0) / len(idx))
-        failures = mpc_failure_count(outputs)
-        mpc_failures += failures or 0.0
+        if key not in perception:
+            perception[key] = perception_outputs(model, batch)
+            t0 = time.perf_counter()  # the perception is shared: time the planning stage
+        outputs = model(batch, stage=2, features=perception[key])
+    dets = model.detect(outputs)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    accs.latency.append(1000.0 * (time.perf_counter() - t0) / len(batch["scenario"]))
+    accs.mpc_failures += mpc_failure_count(outputs) or 0.0
+    return outputs, dets
 
-        for b, det in enumerate(dets):
-            m = _np(batch["gt_mask"][b]).astype(bool)
-            gt = _np(batch["gt_boxes"][b])[m]
-            pb, ps = _np(det["boxes"]).astype(np.float64), _np(det["scores"]).astype(np.float64)
-            accs[b].add_detection(box7_to_5(pb), ps, box7_to_5(gt).astype(np.float64))
-            fut = _np(det["future"]).astype(np.float64).reshape(len(pb), cfg.data.future, 2)
-            accs[b].add_prediction(
-                pb[:, :2],
-                fut,
-                gt[:, :2],
-                _np(batch["gt_future"][b])[m],
-                _np(batch["gt_future_valid"][b])[m].astype(bool),
-                pred_scores=ps,
-            )
-        occ = np.round(_np(torch.sigmoid(outputs["occupancy"].float())), 4)
-        occ_gt = _np(batch["occupancy"])
-        for b in range(len(idx)):
-            accs[b].add_occupancy(occ[b : b + 1], occ_gt[b : b + 1])
 
-        plan = _np(outputs["plan"]).astype(np.float64)
-        steps = cfg.data.future + 1
-        rows = ego_rows(batch)
-        for b, row in enumerate(rows):
-            ego_v = int(torch.nonzero(batch["veh_is_ego"][b]).flatten()[0])
-            if not bool(batch["veh_future_valid"][b, ego_v].all()):
-                continue
-            zero = np.zeros((1, 1, 3))
-            planned = np.concatenate([zero, plan[row][None]], 1)
-            gt_plan = np.concatenate([zero, _np(batch["veh_future"][b, ego_v])[None]], 1)
-            speed = float(batch["veh_speed"][b, ego_v])
-            const = np.zeros((1, steps, 3))
-            const[0, :, 0] = speed * _DT * np.arange(steps)
-            size = _np(batch["veh_size"][b, ego_v])[None].astype(np.float64)
-            agents, agent_size, valid = _gt_agents(batch, b)
-            inputs = (size, agents[None], agent_size[None], valid[None])
-            accs[b].add_planning(planned, gt_plan, *inputs)
-            cvs[b].add_planning(const, gt_plan, *inputs)
-            if "veh_route" in batch:
-                rcv = route_cv_plan(batch["veh_route"][b, ego_v], speed, steps - 1)
-                rcvs[b].add_planning(np.concatenate([zero, rcv[None]], 1), gt_plan, *inputs)
+def _add_detections(tees, dets, batch, cfg) -> None:
+    """AP (boxes, BEV) and EPA (detections with their futures) per sample."""
+    for b, det in enumerate(dets):
+        m = _np(batch["gt_mask"][b]).astype(bool)
+        gt = _np(batch["gt_boxes"][b])[m]
+        pb, ps = _np(det["boxes"]).astype(np.float64), _np(det["scores"]).astype(np.float64)
+        tees[b]["model"].add_detection(box7_to_5(pb), ps, box7_to_5(gt).astype(np.float64))
+        fut = _np(det["future"]).astype(np.float64).reshape(len(pb), cfg.data.future, 2)
+        tees[b]["model"].add_prediction(
+            pb[:, :2],
+            fut,
+            gt[:, :2],
+            _np(batch["gt_future"][b])[m],
+            _np(batch["gt_future_valid"][b])[m].astype(bool),
+            pred_scores=ps,
+        )
 
-        if outputs.get("risk_map") is not None and risk_map is not None:
-            cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres)[rows]
-            w = outputs["risk_map"][rows]
-            lifts, ents = risk_metrics.lift(w, cells).cpu(), risk_metrics.entropy(w).cpu()
-            for b in range(len(idx)):
-                accs[b].add_risk(lifts[b : b + 1], ents[b : b + 1])
-            for name, ref in ref_maps.items():
-                r = ref.to(w.device, w.dtype).reshape(1, -1).expand_as(w)
-                r_lift, r_ent = risk_metrics.lift(r, cells).cpu(), risk_metrics.entropy(r).cpu()
-                for b in range(len(idx)):
-                    scene = str(batch["scenario"][b])
-                    acc = ref_scenes[name].setdefault(scene, _new_accumulator(cfg))
-                    _Tee(ref_all[name], acc).add_risk(r_lift[b : b + 1], r_ent[b : b + 1])
 
-        if "bits" in outputs and cfg.model.fusion != "none":
-            bt = _np(outputs["bits"]).astype(np.float64)
-            am = _np(batch["agent_mask"]).astype(bool) if "agent_mask" in batch else None
-            for b in range(bt.shape[0]):
-                row = bt[b] if am is None else bt[b][am[b][: bt.shape[1]]]
-                bits.append(float(row[1:].sum()))
-        else:
-            bits.extend([0.0] * len(dets))
+def _add_occupancy(tees, outputs, batch) -> None:
+    occ = np.round(_np(torch.sigmoid(outputs["occupancy"].float())), 4)
+    occ_gt = _np(batch["occupancy"])
+    for b, tee in enumerate(tees):
+        tee["model"].add_occupancy(occ[b : b + 1], occ_gt[b : b + 1])
 
-    m = acc_all.compute()
-    c = cv_all.compute()
-    rc = rcv_all.compute()
-    lat = latency[1:] if len(latency) > 1 else latency
-    metrics = {
-        "ap@0.3": m["ap@0.3"],
-        "ap@0.5": m["ap@0.5"],
-        "ap@0.7": m["ap@0.7"],
-        "epa": m["epa"],
-        "occupancy_auc": m["occupancy_auc"],
-        "soft_iou": m["soft_iou"],
-        "ade": m["ade"],
-        "cr": m["cr"],
-        "box_collision_rate": m["box_cr"],
-        "cr_gt": m["cr_gt"],
-        "bits_per_frame": float(np.mean(bits)) if bits else float("nan"),
-        # with a shared (cached) perception only the planning stage was timed: not comparable
-        "latency_ms": float(np.mean(lat)) if lat and perception is None else float("nan"),
-    }
-    if risk_map is not None and "risk_map" in outputs:
+
+def _add_planning(tees, outputs, batch, cfg) -> None:
+    """ADE, CR and box-collision rate of the ego's plan and of the references (constant
+    velocity, route_cv) against the GT ego future; samples without a full ego future are left
+    out."""
+    plan = _np(outputs["plan"]).astype(np.float64)
+    steps = cfg.data.future + 1
+    zero = np.zeros((1, 1, 3))
+    for b, row in enumerate(ego_rows(batch)):
+        ego_v = int(torch.nonzero(batch["veh_is_ego"][b]).flatten()[0])
+        if not bool(batch["veh_future_valid"][b, ego_v].all()):
+            continue
+        planned = np.concatenate([zero, plan[row][None]], 1)
+        gt_plan = np.concatenate([zero, _np(batch["veh_future"][b, ego_v])[None]], 1)
+        speed = float(batch["veh_speed"][b, ego_v])
+        const = np.zeros((1, steps, 3))
+        const[0, :, 0] = speed * _DT * np.arange(steps)
+        size = _np(batch["veh_size"][b, ego_v])[None].astype(np.float64)
+        agents, agent_size, valid = _gt_agents(batch, b)
+        inputs = (size, agents[None], agent_size[None], valid[None])
+        tees[b]["model"].add_planning(planned, gt_plan, *inputs)
+        tees[b]["cv"].add_planning(const, gt_plan, *inputs)
+        if "veh_route" in batch:
+            rcv = route_cv_plan(batch["veh_route"][b, ego_v], speed, steps - 1)
+            tees[b]["route_cv"].add_planning(np.concatenate([zero, rcv[None]], 1), gt_plan, *inputs)
+
+
+def _add_risk(tees, outputs, batch, risk_map, ref_maps) -> bool:
+    """risk_lift / risk_entropy of the ego's row of W_r, and of each reference map, on the same
+    conflict cells; returns whether the model has a risk map to measure."""
+    from riskmm.metrics import risk as risk_metrics
+
+    if outputs.get("risk_map") is None or risk_map is None:
+        return False
+    rows = ego_rows(batch)
+    cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres)[rows]
+    w = outputs["risk_map"][rows]
+    maps = {"model": w}
+    for name, ref in ref_maps.items():
+        maps[f"map:{name}"] = ref.to(w.device, w.dtype).reshape(1, -1).expand_as(w)
+    for kind, m in maps.items():
+        lifts, ents = risk_metrics.lift(m, cells).cpu(), risk_metrics.entropy(m).cpu()
+        for b, tee in enumerate(tees):
+            tee[kind].add_risk(lifts[b : b + 1], ents[b : b + 1])
+    return True
+
+
+def _bits(outputs, batch, cfg, n: int) -> list[float]:
+    """Bits each sample's ego received (the non-ego agents' shares); 0 without sharing."""
+    if "bits" not in outputs or cfg.model.fusion == "none":
+        return [0.0] * n
+    bt = _np(outputs["bits"]).astype(np.float64)
+    am = _np(batch["agent_mask"]).astype(bool) if "agent_mask" in batch else None
+    out = []
+    for b in range(bt.shape[0]):
+        row = bt[b] if am is None else bt[b][am[b][: bt.shape[1]]]
+        out.append(float(row[1:].sum()))
+    return out
+
+
+def _result(accs: _Accumulators, cfg, model, device, n_boot, boot_seed, perception, batch_size):
+    """The result dict (module docstring) from the gathered accumulators."""
+    m = accs.split["model"].compute()
+    c = accs.split["cv"].compute()
+    rc = accs.split["route_cv"].compute()
+    lat = accs.latency[1:] if len(accs.latency) > 1 else accs.latency
+    metrics = {k: m[_ACC_NAME.get(k, k)] for k in METRICS[:-2]}
+    metrics["bits_per_frame"] = float(np.mean(accs.bits)) if accs.bits else float("nan")
+    # with a shared (cached) perception only the planning stage was timed: not comparable
+    metrics["latency_ms"] = float(np.mean(lat)) if lat and perception is None else float("nan")
+    if accs.has_risk:  # a model with a risk map
         metrics["risk_lift"], metrics["risk_entropy"] = m["risk_lift"], m["risk_entropy"]
     refs = {
         "constant_velocity": {"ade": c["ade"], "cr": c["cr"], "box_collision_rate": c["box_cr"]},
         "gt_trajectory": {"ade": 0.0, "cr": m["cr_gt"], "box_collision_rate": m["box_cr_gt"]},
-        "route_cv": {
-            "ade": rc.get("ade", float("nan")),
-            "cr": rc.get("cr", float("nan")),
-            "box_collision_rate": rc.get("box_cr", float("nan")),
-        },
+        "route_cv": {"ade": rc["ade"], "cr": rc["cr"], "box_collision_rate": rc["box_cr"]},
     }
-    if ref_maps:
-        out_refs = {}
-        for name in ref_maps:
-            r = ref_all[name].compute()
-            out_refs[name] = {"risk_lift": r["risk_lift"], "risk_entropy": r["risk_entropy"]}
+    order = sorted(accs.scenes)
     out = {
         "metrics": metrics,
         "references": refs,
         "meta": {
             "frames": int(m["frames_detection"]),
             "planning_scenarios": int(m["scenarios_planning"]),
-            "scenes": len(scenes),
+            "scenes": len(order),
+            "scene_names": order,
             "perception_cached": perception is not None,
-            "mpc_failures": mpc_failures,
+            "mpc_failures": accs.mpc_failures,
             "device": str(device),
             "batch_size": batch_size,
             "bootstrap": {"resamples": n_boot, "seed": boot_seed, "unit": "test scene"},
         },
     }
-    if ref_maps:
-        out["reference_maps"] = out_refs
+    names = list(accs.ref_maps)
+    if names:
+        out["reference_maps"] = {}
+        for name in names:
+            r = accs.split[f"map:{name}"].compute()
+            out["reference_maps"][name] = {
+                "risk_lift": r["risk_lift"],
+                "risk_entropy": r["risk_entropy"],
+            }
     # Per scene (sorted names), the (numerator, denominator) of every ratio metric: what a
     # bootstrap over scenes and training seeds needs (riskmm.metrics.bootstrap.ratio_bootstrap;
     # not JSON).
-    order = sorted(scenes)
-    out["meta"]["scene_names"] = order
     rk = MetricAccumulator.RATIO_KEYS
     out["ratio_tables"] = {
-        "metrics": ratio_table([scenes[k][0] for k in order], rk),
-        "constant_velocity": ratio_table([scenes[k][1] for k in order], rk),
-        "route_cv": ratio_table([scenes[k][2] for k in order], rk),
-        "reference_maps": {
-            name: ratio_table([ref_scenes[name].get(k) or _new_accumulator(cfg) for k in order], rk)
-            for name in ref_maps
-        },
+        "metrics": ratio_table(accs.scene_accs("model", order), rk),
+        "constant_velocity": ratio_table(accs.scene_accs("cv", order), rk),
+        "route_cv": ratio_table(accs.scene_accs("route_cv", order), rk),
+        "reference_maps": {n: ratio_table(accs.scene_accs(f"map:{n}", order), rk) for n in names},
     }
     if n_boot:
-        # Per-scene accumulators, resampled (DESIGN §4 Intervals). bits / latency are not
-        # resampled (a cost, not a result).
-        keys = _BOOT_KEYS + (("risk_lift", "risk_entropy") if "risk_lift" in metrics else ())
-        names = [k for k in scenes]
-        bm = bootstrap([scenes[k][0] for k in names], keys, n_boot, boot_seed)
-        bc = bootstrap([scenes[k][1] for k in names], ("ade", "cr", "box_cr"), n_boot, boot_seed)
-        br = bootstrap([scenes[k][2] for k in names], ("ade", "cr", "box_cr"), n_boot, boot_seed)
-        boot = {_METRIC_NAME.get(k, k): v for k, v in bm.items() if k not in ("cr_gt", "box_cr_gt")}
-        boot_cv = {_METRIC_NAME.get(k, k): v for k, v in bc.items()}
-        boot_rcv = {_METRIC_NAME.get(k, k): v for k, v in br.items()}
-        boot_gt = {"cr": bm["cr_gt"], "box_collision_rate": bm["box_cr_gt"]}
-        out["ci95"] = {k: ci95(v) for k, v in boot.items()}
-        out["references_ci95"] = {
-            "constant_velocity": {k: ci95(v) for k, v in boot_cv.items()},
-            "gt_trajectory": {k: ci95(v) for k, v in boot_gt.items()},
-            "route_cv": {k: ci95(v) for k, v in boot_rcv.items()},
-        }
-        out["bootstrap"] = {  # the resampled values, for paired comparisons (not JSON)
-            "metrics": boot,
-            "constant_velocity": boot_cv,
-            "gt_trajectory": {"ade": np.zeros(n_boot), **boot_gt},
-            "route_cv": boot_rcv,
-        }
-        if ref_maps:
-            # the same scenes in the same order as the model's resamples (a scene without a
-            # conflict cell contributes an empty accumulator)
-            out["bootstrap"]["reference_maps"] = {}
-            for name in ref_maps:
-                accs_n = [ref_scenes[name].get(k) or _new_accumulator(cfg) for k in names]
-                br_n = bootstrap(accs_n, ("risk_lift",), n_boot, boot_seed)
-                out["bootstrap"]["reference_maps"][name] = br_n
-                out["reference_maps"][name]["ci95"] = {"risk_lift": ci95(br_n["risk_lift"])}
+        _intervals(out, accs, order, n_boot, boot_seed, "risk_lift" in metrics)
     return out
+
+
+def _intervals(out: dict, accs: _Accumulators, order, n_boot, boot_seed, with_risk) -> None:
+    """95 % bootstrap intervals over the scenes (DESIGN §4 Intervals) into ``out["ci95"]`` and
+    ``out["references_ci95"]``, and the resampled values into ``out["bootstrap"]`` (the same
+    resamples for every model evaluated on the same scenes with the same seed, so rows can be
+    compared pairwise; not JSON). bits / latency are not resampled (a cost, not a result)."""
+    keys = _BOOT_KEYS + (("risk_lift", "risk_entropy") if with_risk else ())
+    bm = bootstrap(accs.scene_accs("model", order), keys, n_boot, boot_seed)
+    three = ("ade", "cr", "box_cr")
+    bc = bootstrap(accs.scene_accs("cv", order), three, n_boot, boot_seed)
+    br = bootstrap(accs.scene_accs("route_cv", order), three, n_boot, boot_seed)
+    boot = {_METRIC_NAME.get(k, k): v for k, v in bm.items() if k not in ("cr_gt", "box_cr_gt")}
+    boot_cv = {_METRIC_NAME.get(k, k): v for k, v in bc.items()}
+    boot_rcv = {_METRIC_NAME.get(k, k): v for k, v in br.items()}
+    boot_gt = {"cr": bm["cr_gt"], "box_collision_rate": bm["box_cr_gt"]}
+    out["ci95"] = {k: ci95(v) for k, v in boot.items()}
+    out["references_ci95"] = {
+        "constant_velocity": {k: ci95(v) for k, v in boot_cv.items()},
+        "gt_trajectory": {k: ci95(v) for k, v in boot_gt.items()},
+        "route_cv": {k: ci95(v) for k, v in boot_rcv.items()},
+    }
+    out["bootstrap"] = {
+        "metrics": boot,
+        "constant_velocity": boot_cv,
+        "gt_trajectory": {"ade": np.zeros(n_boot), **boot_gt},
+        "route_cv": boot_rcv,
+    }
+    if accs.ref_maps:
+        out["bootstrap"]["reference_maps"] = {}
+        for name in accs.ref_maps:
+            b = bootstrap(accs.scene_accs(f"map:{name}", order), ("risk_lift",), n_boot, boot_seed)
+            out["bootstrap"]["reference_maps"][name] = b
+            out["reference_maps"][name]["ci95"] = {"risk_lift": ci95(b["risk_lift"])}
 
 
 # Accumulator keys resampled for the intervals (the METRICS that are results, not costs, in the
