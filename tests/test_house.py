@@ -205,8 +205,14 @@ def test_freezing_a_perception_that_never_trained_is_refused(tmp_path):
 def test_auto_workers_leave_a_small_machine_without_workers(monkeypatch):
     from riskmm.engine import source
 
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     for cores, want in ((2, 0), (4, 0), (6, 4), (16, 8)):
         monkeypatch.setattr(source.os, "sched_getaffinity", lambda _pid, n=cores: set(range(n)))
         assert source.resolve_workers("auto") == want
     assert source.resolve_workers(3) == 3
+    # torchrun: the node's cores are shared by its ranks (8 ranks on 64 cores: 6 workers each)
+    for cores, ranks, want in ((64, 8, 6), (16, 8, 0), (16, 2, 6), (128, 8, 8)):
+        monkeypatch.setattr(source.os, "sched_getaffinity", lambda _pid, n=cores: set(range(n)))
+        monkeypatch.setenv("LOCAL_WORLD_SIZE", str(ranks))
+        assert source.resolve_workers("auto") == want, (cores, ranks)
     assert load_config("paper").train.num_workers == "auto"

@@ -165,16 +165,22 @@ def test_precision_settings():
     scaler.update()
     assert torch.equal(p.detach(), torch.full((2,), -1.0))
     assert scaler.state_dict() == {}
-    # TF32: never for fp32 nor off CUDA; bf16 / fp16 on CUDA switch it on (and restore_tf32 back).
+    # TF32 (train.tf32): never off CUDA nor when disabled; on CUDA whatever the precision (an
+    # fp32 run too), and restore_tf32 puts the settings back.
     before = tf32_state()
-    assert enable_tf32("bf16", "cpu") == before and tf32_state() == before
-    assert enable_tf32("fp32", "cuda") == before and tf32_state() == before
+    assert enable_tf32(True, "cpu") == before and tf32_state() == before
+    assert enable_tf32(False, "cuda") == before and tf32_state() == before
     try:
-        enable_tf32("bf16", "cuda")
+        enable_tf32(True, "cuda")
         assert tf32_state() == {"matmul": True, "cudnn": True, "precision": "high"}
     finally:
         restore_tf32(before)
     assert tf32_state() == before
+    with pytest.raises(TypeError, match="train.tf32"):
+        enable_tf32("bf16", "cuda")
+    # the default is on, and a run records it in its config
+    assert load_config("demo").train.tf32 is True
+    assert load_config("demo").to_dict()["train"]["tf32"] is True
 
 
 def test_the_training_loop_runs_both_stages_in_bf16(tmp_path):

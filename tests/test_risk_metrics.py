@@ -11,6 +11,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
+from riskmm.grid import BevGrid
 from riskmm.metrics import MetricAccumulator
 from riskmm.metrics import risk as R
 from riskmm.metrics.bootstrap import (
@@ -63,16 +64,17 @@ def test_conflict_cells_equal_a_brute_force_loop(seed):
     av = rng.random((n, n_a, k)) < 0.8
     xs, ys = np.meshgrid(np.arange(-20, 20, 1.6) + 0.8, np.arange(-12, 12, 1.6) + 0.8)
     centres = np.stack([xs.ravel(), ys.ravel()], -1)
-    got = R.conflict_cells(
-        torch.tensor(path),
-        torch.tensor(pv),
-        torch.tensor(agents),
-        torch.tensor(av),
-        torch.tensor(centres),
-    ).numpy()
+    args = (torch.tensor(path), torch.tensor(pv), torch.tensor(agents), torch.tensor(av))
+    got = R.conflict_cells(*args, torch.tensor(centres)).numpy()
+    # the windowed form (only the cells around each position), on the same regular grid; agents
+    # off the grid are in the random draw too
+    grid = BevGrid(-20.0, -12.0, 20.0, 12.0, 1.6)
+    assert grid.shape == xs.shape
+    windowed = R.conflict_cells(*args, torch.tensor(centres), grid=grid).numpy()
     for v in range(n):
         want = _brute_conflict(path[v], pv[v], agents[v], av[v], centres)
         np.testing.assert_array_equal(got[v], want)
+        np.testing.assert_array_equal(windowed[v], want)
 
 
 def test_lift_and_entropy_by_hand():

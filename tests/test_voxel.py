@@ -683,7 +683,7 @@ def _count_threads(n_workers, env, monkeypatch):
         def __getitem__(self, i):
             return _core.num_threads()
 
-    for k in ("RISKMM_NUM_THREADS", "RAYON_NUM_THREADS"):
+    for k in ("RISKMM_NUM_THREADS", "RAYON_NUM_THREADS", "LOCAL_WORLD_SIZE"):
         monkeypatch.delenv(k, raising=False)
     for k, v in env.items():
         monkeypatch.setenv(k, v)
@@ -700,6 +700,9 @@ def _count_threads(n_workers, env, monkeypatch):
         (2, {"RAYON_NUM_THREADS": "3"}, 1),  # rounded down
         (2, {"RAYON_NUM_THREADS": "1"}, 1),  # never less than 1
         (2, {"RAYON_NUM_THREADS": "4", "RISKMM_NUM_THREADS": "3"}, 3),  # explicit wins
+        # torchrun: 16 cores shared by 4 ranks, each rank's 2 workers get 2 threads each
+        (2, {"RAYON_NUM_THREADS": "16", "LOCAL_WORLD_SIZE": "4"}, 2),
+        (2, {"RAYON_NUM_THREADS": "4", "LOCAL_WORLD_SIZE": "8"}, 1),  # never less than 1
     ],
 )
 def test_forked_dataloader_worker_pool_is_its_share_of_the_cores(

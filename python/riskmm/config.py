@@ -384,8 +384,9 @@ class TrainConfig:
     # frozen modules in eval mode give the same F_p for the same sample).
     freeze_perception: bool = False
     feature_cache: bool = False
-    # Every eval_every optimiser steps (and at each stage end; 0 = off) rank 0 evaluates the
-    # validate split and keeps checkpoints/best.pt by select_metric (riskmm.engine.loop).
+    # Every eval_every optimiser steps (and at each stage end; 0 = off) the validate split is
+    # evaluated (under torchrun every process its share) and checkpoints/best.pt kept by
+    # select_metric (riskmm.engine.loop).
     eval_every: int = 0
     select_metric: str = "ade"
     # Mixed precision (riskmm.engine.precision): "fp32" (every number as before), "bf16" (CPU or
@@ -393,6 +394,12 @@ class TrainConfig:
     # float32 (riskmm.models.islands).
     precision: str = "fp32"
     PRECISIONS: typing.ClassVar[tuple[str, ...]] = ("fp32", "bf16", "fp16")
+    # TF32 for float32 matmuls / convolutions on CUDA (Ampere and later), whatever the precision
+    # (an fp32 run on an H100 gets it too); no effect off CUDA. Recorded in the run's config.
+    tf32: bool = True
+    # Timeout (s) of the torchrun job's collectives (torch.distributed's process group: gloo /
+    # nccl); a process that waits longer in one (a dead or stuck peer) fails instead of hanging.
+    dist_timeout_s: float = 1800.0
 
     #: The metrics ``select_metric`` may name and which way is better: -1 lower, +1 higher.
     #: (``cr_gt`` does not depend on the model and ``risk_entropy`` has no better side.)
@@ -441,6 +448,9 @@ class TrainConfig:
         if self.lr_min_ratio > 1:
             raise ValueError(f"lr_min_ratio: must be <= 1, got {self.lr_min_ratio!r}")
         _check_real("weight_decay", self.weight_decay, 0.0)
+        _check_real("dist_timeout_s", self.dist_timeout_s, 0.0, strict=True)
+        if not isinstance(self.tf32, bool):
+            raise ValueError(f"tf32: expected true or false, got {self.tf32!r}")
         if self.grad_clip is not None:
             _check_real("grad_clip", self.grad_clip, 0.0, strict=True)
 

@@ -63,7 +63,7 @@ def _run(args, model_factory) -> int:
         cfg = resume_config(args.out, args.set)
     else:
         cfg = load_config(args.config, args.set)
-    dist = setup_distributed(args.device)
+    dist = setup_distributed(args.device, timeout_s=cfg.train.dist_timeout_s)
     try:
         train(
             cfg,

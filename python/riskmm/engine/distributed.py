@@ -91,9 +91,10 @@ def parse_device(device: str | None) -> torch.device:
     return dev
 
 
-def setup_distributed(device: str | None = None) -> Dist:
+def setup_distributed(device: str | None = None, timeout_s: float | None = None) -> Dist:
     """Joins the torchrun job given by ``WORLD_SIZE`` / ``RANK`` / ``LOCAL_RANK`` (gloo on the
-    CPU, nccl on GPUs), or returns a single-process :class:`Dist`."""
+    CPU, nccl on GPUs), or returns a single-process :class:`Dist`. ``timeout_s``: the process
+    group's collective timeout (``train.dist_timeout_s``; None: torch's default)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -112,7 +113,12 @@ def setup_distributed(device: str | None = None) -> Dist:
         if not td.is_initialized():
             if dev.type == "cpu":
                 _gloo_on_loopback_for_one_host(world)
-            td.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+            kw = {}
+            if timeout_s is not None:
+                import datetime
+
+                kw["timeout"] = datetime.timedelta(seconds=float(timeout_s))
+            td.init_process_group("nccl" if dev.type == "cuda" else "gloo", **kw)
     return Dist(rank, world, local, dev)
 
 

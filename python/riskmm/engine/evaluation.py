@@ -437,7 +437,7 @@ def _add_risk(tees, outputs, batch, risk_map, ref_maps) -> bool:
     if outputs.get("risk_map") is None or risk_map is None:
         return False
     rows = ego_rows(batch)
-    cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres)[rows]
+    cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres, risk_map.grid)[rows]
     w = outputs["risk_map"][rows]
     maps = {"model": w}
     for name, ref in ref_maps.items():

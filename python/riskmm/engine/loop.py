@@ -38,10 +38,13 @@ fresh run also writes ``last.pt`` at step 0, so a run that diverges early still 
 loadable, finite checkpoint.
 
 Validation (``train.eval_every`` = N > 0; off by default): every N optimiser steps and at each
-stage end, rank 0 evaluates the ``validate`` split (loaded once at the start like the train split;
-missing or empty: a ``ValueError`` naming it) with :func:`riskmm.engine.evaluation.evaluate`
-(no intervals), the model in eval mode; train mode, the frozen perception and every random stream
-are restored afterwards, so the training records are those of a run without validation. log.jsonl
+stage end the ``validate`` split (loaded once at the start like the train split; missing or
+empty: a ``ValueError`` naming it) is evaluated with :func:`riskmm.engine.evaluation.evaluate`
+(no intervals), the model in eval mode; under torchrun every process evaluates its share of the
+batches and all get the merged result (no process waits in a collective while another validates;
+the collectives' timeout is ``train.dist_timeout_s``), rank 0 writes; train mode, the frozen
+perception and every random stream are restored afterwards, so the training records are those of
+a run without validation. log.jsonl
 gets a record ``{"step", "stage", "val_<metric>": ..., "best"}`` (a metric without a finite value
 is null; training records are the ones with ``loss``), TensorBoard ``val/<metric>``.
 ``checkpoints/best.pt`` (a full checkpoint of that step) is kept by ``train.select_metric``
@@ -70,7 +73,7 @@ with :class:`NonFiniteLoss` (the CLI prints one line and exits 3); ``last.pt`` i
 so it stays the last good one. SIGTERM (and SIGINT) finish the current step, write ``last.pt`` and
 end with :class:`Interrupted` (the CLI exits 143). Under torchrun the stop decision is agreed by
 all processes (it rides on the per-step loss all-reduce), so no process waits on a dead peer; and
-an exception on one process (in the forward, the backward, data loading, rank 0's validation or
+an exception on one process (in the forward, the backward, data loading, validation or rank 0's
 checkpoint writing, start-up) is taken to the next meeting point, where every process raises
 (:mod:`riskmm.engine.distributed`: after start-up, after each forward, inside the gradient
 all-reduce, after the last step). A checkpoint written by another number of processes is refused
@@ -94,6 +97,7 @@ otherwise a DataLoader with ``train.num_workers`` workers builds them per batch,
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import random
@@ -441,6 +445,7 @@ def validate(
             n_boot=0,
             desc="validate",
             batch_size=cfg.train.batch_size,  # faster; the metrics move only by float rounding
+            dist=dist,  # under torchrun every process evaluates its share
         )
     finally:
         set_rng_state(saved)
@@ -572,7 +577,7 @@ def train(
     was_warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
     if dist.device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
-    tf32 = enable_tf32(cfg.train.precision, dist.device)
+    tf32 = enable_tf32(cfg.train.tf32, dist.device)
     try:
         return _train(
             cfg,
@@ -613,220 +618,298 @@ def _train(
     val_data,
     feature_cache,
 ) -> TrainResult:
-    """:func:`train` after its determinism switch; every process meets the others at start-up,
-    after each forward, in each gradient all-reduce and at the end (the meeting points of
-    :mod:`riskmm.engine.distributed`)."""
-    ckpt_dir = run_dir / "checkpoints"
-    tc = cfg.train
-    check_precision(tc.precision, dist.device)  # fp16 on the CPU: ValueError naming the key
-    if tc.freeze_perception:
-        n1 = 0 if tc.end_to_end else (tc.epochs_stage1 or tc.steps_stage1)
-        if not (n1 or resume or exists(init_state) or exists(init_checkpoint)):
-            raise ValueError(
-                "train.freeze_perception: needs a trained perception (stage-1 steps, --init, "
-                "--resume or a warm start); without one stage 2 would plan on random features"
-            )
-    if resume and exists(init_checkpoint):
-        raise ValueError("--init starts a fresh run from a checkpoint's weights: not with --resume")
-
-    # ---- resume point, seeds, model
-    ckpt = load_checkpoint(ckpt_dir / "last.pt") if resume else None
-    torch.manual_seed(tc.seed)
-    np.random.seed(tc.seed)
-    random.seed(tc.seed)
-    model = model_factory(cfg).to(dist.device)
-    if exists(ckpt):
-        load_weights(model, ckpt["model"], ckpt_dir / "last.pt", "the model of its config")
-    elif exists(init_checkpoint):
-        init = load_checkpoint(init_checkpoint)
-        load_weights(model, init["model"], init_checkpoint, "the model of this run's config")
-        del init
-    elif exists(init_state):
-        load_init_state(model, init_state)
-    params = [p for p in model.parameters() if p.requires_grad]
-
-    if data is None:
-        if data_dir is None:
-            raise ValueError("train: give data or data_dir")
-        data = load_split(data_dir, "train", cfg, progress=progress and dist.main)
-    if tc.eval_every and dist.main and val_data is None:
-        val_data = _validate_split(data_dir, cfg, progress)
-    batches_per_epoch = len(epoch_batches(len(data), tc.batch_size, tc.seed, 0, 0, dist.world))
-    plan = stage_plan(cfg, batches_per_epoch)
-    total_steps = sum(n for _, n in plan)
-    if exists(ckpt) and ckpt["data_order"]["world"] != dist.world:
-        raise CheckpointError(
-            f"{ckpt_dir / 'last.pt'}: written by {ckpt['data_order']['world']} process(es), "
-            f"resumed with {dist.world}: the data order would change (resume with the same "
-            "--nproc_per_node)"
-        )
+    """:func:`train` after its determinism switch, in named steps (the class below); every
+    process meets the others at start-up, after each forward, in each gradient all-reduce and at
+    the end (the meeting points of :mod:`riskmm.engine.distributed`)."""
+    run = _Run(cfg, run_dir, dist, progress, feature_cache)
+    run.check_arguments(resume, init_state, init_checkpoint)
+    ckpt = load_checkpoint(run.ckpt_dir / "last.pt") if resume else None
+    model = run.build_model(model_factory, ckpt, init_checkpoint, init_state)
+    run.load_data(data, data_dir, val_data)
+    run.make_state(model, ckpt)
     agree_on_failure(dist)  # start-up meeting point: every process set up, or all stop here
     broadcast_parameters(model, dist)
-
-    if dist.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        cfg.save(run_dir / "config.yaml")
-    log = RunLog(run_dir, enabled=dist.main, resume_step=ckpt["step"] if exists(ckpt) else None)
-
-    def make_optimizer():
-        # On CUDA the fused kernel: one launch for all parameters and no host read of the step
-        # counts. On the CPU torch's default implementation (the numbers of every CPU run).
-        fused = True if dist.device.type == "cuda" else None
-        return torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay, fused=fused)
-
-    state = TrainState(
-        model=model,
-        optimizer=make_optimizer(),
-        plan=plan,
-        params=params,
-        scaler=GradScalerLike(tc.precision, dist.device),
-    )
-    if exists(ckpt):
-        state.scaler.load_state_dict(ckpt.get("scaler") or {})
-        state.step, state.stage_idx = ckpt["step"], ckpt["stage_index"]
-        state.stage_step = ckpt["stage_step"]
-        state.epoch, state.cursor = ckpt["data_order"]["epoch"], ckpt["data_order"]["batch"]
-        if state.stage_idx < len(plan) and state.stage_step < plan[state.stage_idx][1]:
-            try:
-                state.optimizer.load_state_dict(ckpt["optimizer"])
-            except (ValueError, KeyError, RuntimeError) as e:
-                raise CheckpointError(
-                    f"{ckpt_dir / 'last.pt'}: optimiser state does not fit the model: "
-                    f"{str(e).strip().splitlines()[0][:160] if str(e).strip() else repr(e)}"
-                ) from None
-        set_rng_state(ckpt["rng"])
-        best = ckpt.get("best")  # a changed select_metric starts a new selection
-        state.best = best if exists(best) and best.get("metric") == tc.select_metric else None
-
-    def save(*names: str) -> None:
-        if not dist.main:
-            return
-        payload = state.payload(cfg, dist.world)
-        for name in names:
-            save_checkpoint(ckpt_dir / name, payload)
-
-    # ---- signals: finish the step, checkpoint, stop
-    stop = {"signal": 0}
-    old_handlers = {}
-    bar = None
-    last_good = state.step
+    run.open_log(ckpt)
     try:
-        if handle_signals:
-
-            def on_signal(signum, frame):
-                stop["signal"] = signum
-
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                old_handlers[sig] = signal.signal(sig, on_signal)
-
-        if not exists(ckpt):
-            save("last.pt")  # step 0: a good checkpoint exists even if the first steps diverge
-            if dist.main:  # a best.pt of an earlier run in RUN is not this run's
-                (ckpt_dir / "best.pt").unlink(missing_ok=True)
-
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=total_steps,
-            initial=state.step,
-            desc="train",
-            unit="step",
-            disable=not (progress and dist.main),
-        )
-        model.train()
-        batches = epoch_batches(
-            len(data), tc.batch_size, tc.seed, state.epoch, dist.rank, dist.world
-        )
-        batch_iter = data.batches(batches[state.cursor :])
-        t_start = time.perf_counter()
-        while state.stage_idx < len(plan):
-            stage, stage_steps = plan[state.stage_idx]
-            if state.stage_step >= stage_steps:  # stage done (also: resumed at its end)
-                state.stage_idx, state.stage_step = state.stage_idx + 1, 0
-                state.optimizer = make_optimizer()
-                continue
-
-            # learning rate of this step
-            lr = cosine_lr(state.stage_step, stage_steps, cfg)
-            for group in state.optimizer.param_groups:
-                group["lr"] = lr
-
-            # next batch of the fixed order
-            if state.cursor >= len(batches):
-                state.epoch, state.cursor = state.epoch + 1, 0
-                batches = epoch_batches(
-                    len(data), tc.batch_size, tc.seed, state.epoch, dist.rank, dist.world
-                )
-                batch_iter = data.batches(batches)
-            batch = to_device(next(batch_iter), dist.device)
-            state.cursor += 1
-
-            frozen = stage == 2 and tc.freeze_perception
-            if frozen != state.frozen:
-                if not hasattr(model, "freeze_perception"):
-                    raise ValueError(
-                        "train.freeze_perception: this model has no perception to freeze"
-                    )
-                model.freeze_perception(frozen)
-                state.frozen = frozen
-                state.cache = None
-                if frozen and tc.feature_cache:
-                    state.cache = feature_cache if exists(feature_cache) else FeatureCache()
-                    state.cache.fill(model, data, dist.device, progress and dist.main)
-            record, stopping = train_step(state, batch, stage, cfg, dist, stop["signal"] != 0)
-            state.step += 1
-            state.stage_step += 1
-
-            # log
-            terms = record.pop("_terms")
-            log.write({"step": state.step, "stage": stage, "lr": lr, **record})
-            bar.update(1)
-            if dist.main and progress:
-                shown = {k: f"{v:.3g}" for k, v in list(terms.items())[:5]}
-                bar.set_postfix(stage=stage, lr=f"{lr:.2e}", **shown)
-
-            # validate (rank 0; best.pt), checkpoint
-            stage_end = state.stage_step >= stage_steps
-            validating = tc.eval_every > 0 and (state.step % tc.eval_every == 0 or stage_end)
-            checkpointing = state.step % tc.checkpoint_every == 0 or stage_end or stopping
-            if (validating or checkpointing) and not all(
-                bool(torch.isfinite(p).all()) for p in params
-            ):  # every process checks its (identical) parameters: an agreed stop
-                raise mark_agreed(
-                    NonFiniteLoss(f"non-finite parameters after step {state.step} (stage {stage})")
-                )
-            if validating and dist.main and validate(state, val_data, cfg, dist, log, stage):
-                save("best.pt")
-            if checkpointing:
-                save("last.pt", *([f"stage{stage}.pt"] if stage_end else []))
-                last_good = state.step
-            if stopping:
-                raise mark_agreed(
-                    Interrupted(
-                        f"stopped by signal at step {state.step}; {ckpt_dir / 'last.pt'} holds it",
-                        signum=stop["signal"] or signal.SIGTERM,
-                    )
-                )
-        agree_on_failure(dist)  # end meeting point: no process failed after its last step
+        with _stop_on_signals(handle_signals) as stop:
+            run.start(fresh=ckpt is None)
+            while not run.done():
+                run.step(stop)
+            agree_on_failure(dist)  # end meeting point: no process failed after its last step
     except NonFiniteLoss as e:
         stop_error = NonFiniteLoss(
-            f"{e}; {ckpt_dir / 'last.pt'} is the last good checkpoint (step {last_good})"
+            f"{e}; {run.ckpt_dir / 'last.pt'} is the last good checkpoint (step {run.last_good})"
         )
         raise (mark_agreed(stop_error) if agreed(e) else stop_error) from None
     finally:
-        if state.frozen:
-            model.freeze_perception(False)
-        if exists(bar):
-            bar.close()
-        log.close()
-        for sig, h in old_handlers.items():
+        run.close()
+    run.report()
+    return TrainResult(model=model, config=cfg, step=run.state.step, run_dir=run_dir)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(enabled: bool):
+    """``{"signal": signum}`` set by SIGTERM / SIGINT while the block runs (the loop finishes its
+    step, checkpoints and stops); the handlers before are put back afterwards."""
+    stop = {"signal": 0}
+    old = {}
+
+    def on_signal(signum, frame):
+        stop["signal"] = signum
+
+    try:
+        if enabled:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                old[sig] = signal.signal(sig, on_signal)
+        yield stop
+    finally:
+        for sig, h in old.items():
             signal.signal(sig, h)
-    if dist.main and progress:
-        dt = time.perf_counter() - t_start
-        print(
-            f"trained {total_steps} steps in {dt:.0f} s; checkpoints in {ckpt_dir}", file=sys.stderr
+
+
+class _Run:
+    """One training run's steps (what :func:`_train` calls, in order)."""
+
+    def __init__(self, cfg: Config, run_dir: Path, dist: Dist, progress: bool, feature_cache):
+        self.cfg, self.tc, self.dist = cfg, cfg.train, dist
+        self.run_dir, self.ckpt_dir = run_dir, run_dir / "checkpoints"
+        self.progress, self.feature_cache = progress, feature_cache
+        self.bar = self.log = None
+        self.last_good = 0
+
+    def check_arguments(self, resume, init_state, init_checkpoint) -> None:
+        tc = self.tc
+        check_precision(tc.precision, self.dist.device)  # fp16 on the CPU: naming the key
+        if tc.freeze_perception:
+            n1 = 0 if tc.end_to_end else (tc.epochs_stage1 or tc.steps_stage1)
+            if not (n1 or resume or exists(init_state) or exists(init_checkpoint)):
+                raise ValueError(
+                    "train.freeze_perception: needs a trained perception (stage-1 steps, --init, "
+                    "--resume or a warm start); without one stage 2 would plan on random features"
+                )
+        if resume and exists(init_checkpoint):
+            raise ValueError(
+                "--init starts a fresh run from a checkpoint's weights: not with --resume"
+            )
+
+    def build_model(self, model_factory, ckpt, init_checkpoint, init_state) -> nn.Module:
+        """Seeds, then the model: from the resumed checkpoint, an --init checkpoint, a warm
+        start's perception, or fresh."""
+        torch.manual_seed(self.tc.seed)
+        np.random.seed(self.tc.seed)
+        random.seed(self.tc.seed)
+        model = model_factory(self.cfg).to(self.dist.device)
+        if exists(ckpt):
+            load_weights(model, ckpt["model"], self.ckpt_dir / "last.pt", "the model of its config")
+        elif exists(init_checkpoint):
+            init = load_checkpoint(init_checkpoint)
+            load_weights(model, init["model"], init_checkpoint, "the model of this run's config")
+        elif exists(init_state):
+            load_init_state(model, init_state)
+        return model
+
+    def load_data(self, data, data_dir, val_data) -> None:
+        """The train split and (with ``train.eval_every``) the validate split, on every
+        process (each evaluates its share of it)."""
+        if data is None:
+            if data_dir is None:
+                raise ValueError("train: give data or data_dir")
+            main_progress = self.progress and self.dist.main
+            data = load_split(data_dir, "train", self.cfg, progress=main_progress)
+        if self.tc.eval_every and val_data is None:
+            val_data = _validate_split(data_dir, self.cfg, self.progress and self.dist.main)
+        self.data, self.val_data = data, val_data
+
+    def make_state(self, model: nn.Module, ckpt: dict | None) -> None:
+        """The :class:`TrainState` of step 0, or of the resumed checkpoint."""
+        tc, dist = self.tc, self.dist
+        n_batches = len(epoch_batches(len(self.data), tc.batch_size, tc.seed, 0, 0, dist.world))
+        plan = stage_plan(self.cfg, n_batches)
+        if exists(ckpt) and ckpt["data_order"]["world"] != dist.world:
+            raise CheckpointError(
+                f"{self.ckpt_dir / 'last.pt'}: written by {ckpt['data_order']['world']} "
+                f"process(es), resumed with {dist.world}: the data order would change (resume "
+                "with the same --nproc_per_node)"
+            )
+        params = [p for p in model.parameters() if p.requires_grad]
+        self.params = params
+        self.state = state = TrainState(
+            model=model,
+            optimizer=self.make_optimizer(),
+            plan=plan,
+            params=params,
+            scaler=GradScalerLike(tc.precision, dist.device),
         )
-    return TrainResult(model=model, config=cfg, step=state.step, run_dir=run_dir)
+        if exists(ckpt):
+            _restore(state, ckpt, self.ckpt_dir / "last.pt", tc.select_metric)
+        self.last_good = state.step
+
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        # On CUDA the fused kernel: one launch for all parameters and no host read of the step
+        # counts. On the CPU torch's default implementation (the numbers of every CPU run).
+        fused = True if self.dist.device.type == "cuda" else None
+        tc = self.tc
+        return torch.optim.AdamW(self.params, lr=tc.lr, weight_decay=tc.weight_decay, fused=fused)
+
+    def open_log(self, ckpt: dict | None) -> None:
+        if self.dist.main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            self.cfg.save(self.run_dir / "config.yaml")
+        resume_step = ckpt["step"] if exists(ckpt) else None
+        self.log = RunLog(self.run_dir, enabled=self.dist.main, resume_step=resume_step)
+
+    def save(self, *names: str) -> None:
+        if not self.dist.main:
+            return
+        payload = self.state.payload(self.cfg, self.dist.world)
+        for name in names:
+            save_checkpoint(self.ckpt_dir / name, payload)
+
+    def start(self, fresh: bool) -> None:
+        """Step 0's checkpoint (a good one exists even if the first steps diverge), the
+        progress bar, train mode and the data order from the state's cursor."""
+        from tqdm import tqdm
+
+        if fresh:
+            self.save("last.pt")
+            if self.dist.main:  # a best.pt of an earlier run in RUN is not this run's
+                (self.ckpt_dir / "best.pt").unlink(missing_ok=True)
+        st = self.state
+        self.bar = tqdm(
+            total=sum(n for _, n in st.plan),
+            initial=st.step,
+            desc="train",
+            unit="step",
+            disable=not (self.progress and self.dist.main),
+        )
+        st.model.train()
+        self.batches = self._epoch(st.epoch)
+        self.batch_iter = self.data.batches(self.batches[st.cursor :])
+        self.t_start = time.perf_counter()
+
+    def _epoch(self, epoch: int) -> list[list[int]]:
+        tc, d = self.tc, self.dist
+        return epoch_batches(len(self.data), tc.batch_size, tc.seed, epoch, d.rank, d.world)
+
+    def done(self) -> bool:
+        """Moves past finished stages (a fresh optimiser for each); whether all are done."""
+        st = self.state
+        while st.stage_idx < len(st.plan) and st.stage_step >= st.plan[st.stage_idx][1]:
+            st.stage_idx, st.stage_step = st.stage_idx + 1, 0
+            st.optimizer = self.make_optimizer()
+        return st.stage_idx >= len(st.plan)
+
+    def next_batch(self) -> dict:
+        """The next batch of the fixed data order (a new epoch when this one is done)."""
+        st = self.state
+        if st.cursor >= len(self.batches):
+            st.epoch, st.cursor = st.epoch + 1, 0
+            self.batches = self._epoch(st.epoch)
+            self.batch_iter = self.data.batches(self.batches)
+        st.cursor += 1
+        return to_device(next(self.batch_iter), self.dist.device)
+
+    def set_frozen(self, stage: int) -> None:
+        """Freezes the perception in stage 2 with ``train.freeze_perception`` (and fills the
+        F_p cache with ``train.feature_cache``)."""
+        st, tc = self.state, self.tc
+        frozen = stage == 2 and tc.freeze_perception
+        if frozen == st.frozen:
+            return
+        if not hasattr(st.model, "freeze_perception"):
+            raise ValueError("train.freeze_perception: this model has no perception to freeze")
+        st.model.freeze_perception(frozen)
+        st.frozen, st.cache = frozen, None
+        if frozen and tc.feature_cache:
+            fc = self.feature_cache
+            st.cache = fc if exists(fc) else FeatureCache()
+            st.cache.fill(st.model, self.data, self.dist.device, self.progress and self.dist.main)
+
+    def step(self, stop: dict) -> None:
+        """One optimiser step: learning rate, batch, :func:`train_step`, log, then validation
+        and checkpoints where they fall."""
+        st = self.state
+        stage, stage_steps = st.plan[st.stage_idx]
+        lr = cosine_lr(st.stage_step, stage_steps, self.cfg)
+        for group in st.optimizer.param_groups:
+            group["lr"] = lr
+        batch = self.next_batch()
+        self.set_frozen(stage)
+        record, stopping = train_step(st, batch, stage, self.cfg, self.dist, stop["signal"] != 0)
+        st.step += 1
+        st.stage_step += 1
+        terms = record.pop("_terms")
+        self.log.write({"step": st.step, "stage": stage, "lr": lr, **record})
+        self.bar.update(1)
+        if self.dist.main and self.progress:
+            shown = {k: f"{v:.3g}" for k, v in list(terms.items())[:5]}
+            self.bar.set_postfix(stage=stage, lr=f"{lr:.2e}", **shown)
+        self.after_step(stage, st.stage_step >= stage_steps, stopping, stop)
+
+    def after_step(self, stage: int, stage_end: bool, stopping: bool, stop: dict) -> None:
+        """Validation (every process its share; best.pt), checkpoints, and the stop."""
+        st, tc = self.state, self.tc
+        validating = tc.eval_every > 0 and (st.step % tc.eval_every == 0 or stage_end)
+        checkpointing = st.step % tc.checkpoint_every == 0 or stage_end or stopping
+        if (validating or checkpointing) and not all(
+            bool(torch.isfinite(p).all()) for p in self.params
+        ):  # every process checks its (identical) parameters: an agreed stop
+            raise mark_agreed(
+                NonFiniteLoss(f"non-finite parameters after step {st.step} (stage {stage})")
+            )
+        if validating and validate(st, self.val_data, self.cfg, self.dist, self.log, stage):
+            self.save("best.pt")
+        if checkpointing:
+            self.save("last.pt", *([f"stage{stage}.pt"] if stage_end else []))
+            self.last_good = st.step
+        if stopping:
+            raise mark_agreed(
+                Interrupted(
+                    f"stopped by signal at step {st.step}; {self.ckpt_dir / 'last.pt'} holds it",
+                    signum=stop["signal"] or signal.SIGTERM,
+                )
+            )
+
+    def close(self) -> None:
+        st = getattr(self, "state", None)
+        if exists(st) and st.frozen:
+            st.model.freeze_perception(False)
+        if exists(self.bar):
+            self.bar.close()
+        if exists(self.log):
+            self.log.close()
+
+    def report(self) -> None:
+        if self.dist.main and self.progress:
+            total = sum(n for _, n in self.state.plan)
+            dt = time.perf_counter() - self.t_start
+            print(
+                f"trained {total} steps in {dt:.0f} s; checkpoints in {self.ckpt_dir}",
+                file=sys.stderr,
+            )
+
+
+def _restore(state: TrainState, ckpt: dict, path: Path, select_metric: str) -> None:
+    """A resumed run's state from its checkpoint: step, stage, data order, optimiser (of an
+    unfinished stage), RNG streams, and best.pt's entry (a changed select_metric starts a new
+    selection)."""
+    state.scaler.load_state_dict(ckpt.get("scaler") or {})
+    state.step, state.stage_idx = ckpt["step"], ckpt["stage_index"]
+    state.stage_step = ckpt["stage_step"]
+    state.epoch, state.cursor = ckpt["data_order"]["epoch"], ckpt["data_order"]["batch"]
+    plan = state.plan
+    if state.stage_idx < len(plan) and state.stage_step < plan[state.stage_idx][1]:
+        try:
+            state.optimizer.load_state_dict(ckpt["optimizer"])
+        except (ValueError, KeyError, RuntimeError) as e:
+            text = str(e).strip()
+            raise CheckpointError(
+                f"{path}: optimiser state does not fit the model: "
+                f"{text.splitlines()[0][:160] if text else repr(e)}"
+            ) from None
+    set_rng_state(ckpt["rng"])
+    best = ckpt.get("best")
+    state.best = best if exists(best) and best.get("metric") == select_metric else None
 
 
 __all__ = [

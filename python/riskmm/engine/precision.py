@@ -12,12 +12,13 @@
   ``step`` calls ``optimizer.step()``), so the loop has one code path. With fp16 a step whose
   gradients hold inf / NaN is skipped by ``step`` and the scale backs off: such a step is not a
   divergence.
-* :func:`enable_tf32` ``(precision, device)``: on CUDA and with a precision other than fp32,
-  float32 matmuls and convolutions may use TF32 (``torch.backends.cuda.matmul.allow_tf32``,
-  ``torch.backends.cudnn.allow_tf32``, ``torch.set_float32_matmul_precision("high")``): the
-  float32 islands' matmuls then run at TF32's 10-bit mantissa, still 3 bits more than bf16. fp32
-  leaves the settings alone (torch's defaults: TF32 convolutions, IEEE matmuls), so fp32 numbers do
-  not change; the CPU is never touched. Returns the previous settings for :func:`restore_tf32`.
+* :func:`enable_tf32` ``(enabled, device)`` (``train.tf32``, on by default): on CUDA float32
+  matmuls and convolutions may use TF32 (``torch.backends.cuda.matmul.allow_tf32``,
+  ``torch.backends.cudnn.allow_tf32``, ``torch.set_float32_matmul_precision("high")``), whatever
+  the precision (an fp32 run on an H100 gets TF32 too, as its users expect): float32 islands'
+  matmuls then run at TF32's 10-bit mantissa, still 3 bits more than bf16. ``train.tf32=false``
+  leaves torch's defaults (TF32 convolutions, IEEE matmuls); the CPU is never touched. Returns
+  the previous settings for :func:`restore_tf32`.
   The MPC (``ops.mpc_solve``) computes in float64 on every backend, so TF32 never reaches it.
 
 Where numerics need float32 under autocast, the model computes in float32 islands
@@ -139,12 +140,14 @@ def tf32_state() -> dict:
     }
 
 
-def enable_tf32(precision: str, device) -> dict:
-    """Lets float32 matmuls / convolutions use TF32 on CUDA when ``precision`` is not fp32 (module
-    docstring). Returns the settings before (:func:`restore_tf32`); changes nothing for fp32 or
-    off CUDA."""
+def enable_tf32(enabled: bool, device) -> dict:
+    """Lets float32 matmuls / convolutions use TF32 on CUDA when ``enabled`` (``train.tf32``,
+    whatever ``train.precision``: module docstring). Returns the settings before
+    (:func:`restore_tf32`); changes nothing when not enabled or off CUDA."""
+    if not isinstance(enabled, bool):
+        raise TypeError(f"enabled: expected a bool (train.tf32), got {enabled!r}")
     before = tf32_state()
-    if precision != "fp32" and _device_type(device) == "cuda":
+    if enabled and _device_type(device) == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
         torch.set_float32_matmul_precision("high")

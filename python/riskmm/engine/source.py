@@ -103,15 +103,22 @@ class _BatchLists:
 
 
 def resolve_workers(num_workers: int | str) -> int:
-    """``train.num_workers``: an int as given; ``"auto"`` = ``min(8, cores − 2)`` on a machine
-    with more than 4 cores (the main process and the GPU feeder keep two), else 0."""
+    """``train.num_workers``: an int as given; ``"auto"`` = ``min(8, share − 2)`` where this
+    process's share of the cores is more than 4 (its main process and the GPU feeder keep two),
+    else 0. ``share`` = cores / ``LOCAL_WORLD_SIZE`` (torchrun's ranks on this node, 1 when
+    unset), so 8 ranks on a node do not each start a node's worth of workers."""
     if num_workers != "auto":
         return int(num_workers)
     try:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
-    return min(8, cores - 2) if cores > 4 else 0
+    try:
+        ranks = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    except ValueError:
+        ranks = 1
+    share = cores // ranks
+    return min(8, share - 2) if share > 4 else 0
 
 
 def load_split(

@@ -29,6 +29,32 @@ CONFLICT_RANGE = 10.0  # m: an agent this close to the vehicle's path is in conf
 CELL_RADIUS = 2.0  # m: cells this close to a conflict agent's positions are conflict cells
 
 
+def _near_cells_windowed(agents, av, centres, grid) -> torch.Tensor:
+    """``[B, A, H·W]`` bool: the cells whose centre lies within ``CELL_RADIUS`` of some valid
+    position of each agent, by looking only at the few cells around each position (the same
+    test as the dense one: each candidate's centre distance ``<= CELL_RADIUS``)."""
+    b_n, n_a, k = agents.shape[:3]
+    h, w = grid.shape
+    r = int(math.ceil(CELL_RADIUS / grid.resolution)) + 1
+    off = torch.arange(-r, r + 1, device=agents.device)
+    dr, dc = torch.meshgrid(off, off, indexing="ij")
+    dr, dc = dr.reshape(-1), dc.reshape(-1)  # [O]
+    pts = agents.detach()
+    col = torch.floor((pts[..., 0] - grid.x_min) / grid.resolution).long()  # [B, A, K]
+    row = torch.floor((pts[..., 1] - grid.y_min) / grid.resolution).long()
+    rr, cc = row[..., None] + dr, col[..., None] + dc  # [B, A, K, O]
+    inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w) & av[..., None]
+    flat = rr.clamp(0, h - 1) * w + cc.clamp(0, w - 1)
+    cen = centres.to(pts.dtype)[flat]  # [B, A, K, O, 2]
+    close = (cen - pts[..., None, :]).norm(dim=-1) <= CELL_RADIUS
+    hit = inside & close
+    out = torch.zeros(b_n, n_a, h * w, dtype=torch.bool, device=agents.device)
+    bi = torch.arange(b_n, device=agents.device)[:, None, None, None].expand_as(hit)
+    ai = torch.arange(n_a, device=agents.device)[None, :, None, None].expand_as(hit)
+    out[bi[hit], ai[hit], flat[hit]] = True
+    return out
+
+
 def conflict_cells(
     path: torch.Tensor,
     path_valid: torch.Tensor,
@@ -36,6 +62,7 @@ def conflict_cells(
     agents_valid: torch.Tensor,
     centres: torch.Tensor,
     sample: torch.Tensor | None = None,
+    grid=None,
 ) -> torch.Tensor:
     """Conflict cells (module docstring) of N vehicles.
 
@@ -47,6 +74,9 @@ def conflict_cells(
         agents_valid: ``[N or B, A, K]`` bool; an agent with step 0 invalid is not an agent.
         centres: ``[H·W, 2]`` cell centres (ego frame).
         sample: ``[N]`` int64, the sample of each vehicle (None: agents are per vehicle).
+        grid: the :class:`riskmm.grid.BevGrid` of ``centres`` (row-major cell centres): then only
+            the cells around each agent position are tested (the same result, much faster);
+            None: every cell against every position.
 
     Returns:
         ``[N, H·W]`` bool.
@@ -56,9 +86,12 @@ def conflict_cells(
     b_n, n_a, k = agents.shape[:3]
     if n_a == 0:
         return torch.zeros(path.shape[0], centres.shape[0], dtype=torch.bool, device=path.device)
-    dc = torch.cdist(agents.flatten(1, 2), centres[None].expand(b_n, -1, -1))  # [B, A·K, H·W]
-    dc = torch.where(av.flatten(1, 2)[..., None], dc, torch.full_like(dc, math.inf))
-    near_cells = dc.unflatten(1, (n_a, k)).amin(2) <= CELL_RADIUS  # [B, A, H·W]
+    if grid is None:
+        dc = torch.cdist(agents.flatten(1, 2), centres[None].expand(b_n, -1, -1))  # [B, A·K, H·W]
+        dc = torch.where(av.flatten(1, 2)[..., None], dc, torch.full_like(dc, math.inf))
+        near_cells = dc.unflatten(1, (n_a, k)).amin(2) <= CELL_RADIUS  # [B, A, H·W]
+    else:
+        near_cells = _near_cells_windowed(agents, av, centres, grid)
     if sample is not None:
         agents, av, near_cells = agents[sample], av[sample], near_cells[sample]
     pv = path_valid.bool()
@@ -107,10 +140,11 @@ def vehicle_paths_and_agents(batch: dict) -> tuple[torch.Tensor, ...]:
     return path, path_valid, agents, valid, vehicle_sample(batch)
 
 
-def batch_conflict_cells(batch: dict, centres: torch.Tensor) -> torch.Tensor:
-    """``[ΣV, H·W]`` bool: the conflict cells of every packed vehicle of ``batch``."""
+def batch_conflict_cells(batch: dict, centres: torch.Tensor, grid=None) -> torch.Tensor:
+    """``[ΣV, H·W]`` bool: the conflict cells of every packed vehicle of ``batch`` (``grid``: as
+    :func:`conflict_cells`)."""
     path, pv, agents, av, sample = vehicle_paths_and_agents(batch)
-    return conflict_cells(path, pv, agents, av, centres.to(path.dtype), sample)
+    return conflict_cells(path, pv, agents, av, centres.to(path.dtype), sample, grid)
 
 
 def lift(risk_map: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:

@@ -409,7 +409,7 @@ class RiskMM(nn.Module):
         if "plan" in outputs:
             add(planning_loss(outputs["plan"], batch, self.config), {})  # already weighted
         if self.config.risk_supervision > 0 and outputs.get("risk_map") is not None:
-            cells = batch_conflict_cells(batch, self.risk_map.centres)
+            cells = batch_conflict_cells(batch, self.risk_map.centres, self.risk_map.grid)
             risk = supervision_loss(outputs["risk_map"], cells)
             add({"risk": self.config.risk_supervision * risk}, {})  # weighted here
         total = outputs["features"].new_zeros(())

@@ -241,7 +241,9 @@ def render(
             from riskmm.metrics import risk as risk_metrics
 
             rows = ego_rows(on_device)
-            cells = risk_metrics.batch_conflict_cells(on_device, risk_map.centres)[rows]
+            cells = risk_metrics.batch_conflict_cells(on_device, risk_map.centres, risk_map.grid)[
+                rows
+            ]
             ego_maps = torch.stack(
                 [torch.as_tensor(it["risk_map"][0]).reshape(-1) for it in interps]
             ).to(cells.device)

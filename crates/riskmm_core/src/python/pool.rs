@@ -15,9 +15,10 @@ use crate::error::Error;
 /// workers). So the ops run in a pool of ours, rebuilt whenever the process id changes.
 ///
 /// Its size ([`pool_size`]): `RISKMM_NUM_THREADS` if set (> 0); else, inside a torch DataLoader
-/// worker, the worker's share of the cores, `max(1, cores / num_workers)` (so N workers together
-/// use the machine once instead of N times over); else `cores`. `cores` is `RAYON_NUM_THREADS` if
-/// set, else the CPUs this process may run on.
+/// worker, the worker's share of its rank's cores, `max(1, share / num_workers)` (so N workers
+/// together use the machine once instead of N times over); else the rank's `share`. `share` is
+/// `max(1, cores / LOCAL_WORLD_SIZE)` (torchrun's ranks on this node; 1 rank when unset), and
+/// `cores` is `RAYON_NUM_THREADS` if set, else the CPUs this process may run on.
 pub(super) fn pool(py: Python<'_>) -> PyResult<Arc<rayon::ThreadPool>> {
     static POOL: Mutex<Option<(u32, Arc<rayon::ThreadPool>)>> = Mutex::new(None);
     let pid = std::process::id();
@@ -72,9 +73,12 @@ fn pool_size(py: Python<'_>) -> usize {
     let cores = env_threads("RAYON_NUM_THREADS")
         .or_else(|| std::thread::available_parallelism().ok().map(|n| n.get()))
         .unwrap_or(1);
+    // Under torchrun the node's cores are shared by LOCAL_WORLD_SIZE ranks.
+    let ranks = env_threads("LOCAL_WORLD_SIZE").unwrap_or(1);
+    let share = (cores / ranks).max(1);
     match dataloader_workers(py) {
-        Some(w) if w > 0 => (cores / w).max(1),
-        _ => cores,
+        Some(w) if w > 0 => (share / w).max(1),
+        _ => share,
     }
 }
 
