@@ -2,6 +2,7 @@
 the fusion contract (order of non-ego agents, masked agents), the warp against known poses,
 PillarVFE's scatter-max against a loop, the bit count, and RiskMM end to end on a toy batch."""
 
+import contextlib
 import math
 
 import pytest
@@ -170,6 +171,32 @@ def test_compression_shape_and_bits_exact():
     per = 4 * 5 * 6 * 16  # C/r channels x H x W x 16 bits
     assert bits.tolist() == [[0.0, per, per], [0.0, 0.0, 0.0]]
     assert Compression(16, 2, "float32").bits(mask, 50, 88)[0, 1].item() == 8 * 50 * 88 * 32
+
+
+@pytest.mark.parametrize("autocast", [None, torch.bfloat16])
+def test_compression_stays_finite_beyond_float16s_range(autocast):
+    """Issue 22: a message above 65504 (reachable in bf16 or float32) saturates on the float16
+    wire instead of turning into inf, under every precision."""
+    from riskmm.models.compression import FLOAT16_MAX, to_float16
+
+    big = torch.tensor([1e6, -3e5, 7e4, 65504.0, 1.0, 0.1], dtype=torch.bfloat16)
+    sent = to_float16(big)
+    assert sent.dtype == torch.bfloat16 and torch.isfinite(sent).all()
+    top = float(torch.tensor(FLOAT16_MAX).to(torch.bfloat16))  # 65504 as bf16 holds it
+    assert sent[:3].float().abs().tolist() == [top, top, top]
+    assert torch.isinf(big.half()).any()  # the premise: a plain cast overflows
+    comp = Compression(8, 2, "float16").eval()
+    with torch.no_grad():
+        comp.encoder[0].weight.mul_(1e5)  # encoder outputs far beyond float16's range
+    f = torch.randn(1, 2, 8, 4, 4)
+    ctx = (
+        torch.autocast("cpu", dtype=autocast) if autocast is not None else contextlib.nullcontext()
+    )
+    with ctx:
+        msg = comp.encoder(f[:, 1])
+        assert msg.float().abs().max() > FLOAT16_MAX
+        out, _ = comp(f, torch.tensor([[True, True]]))
+    assert torch.isfinite(out).all()
 
 
 def test_compression_ego_passes_through():

@@ -4,7 +4,9 @@ ego decodes what it receives.
 Encoder: 3×3 conv ``C → C/r`` + BN + ReLU (what goes on the wire, cast to ``share_dtype``);
 decoder: 3×3 conv ``C/r → C`` + BN + ReLU, 3×3 conv ``C → C`` + BN + ReLU (OpenCOOD's
 ``NaiveCompressor``). With ``share_dtype="float16"`` the message is rounded to float16 in the
-forward pass (straight-through gradient), so the model trains on what the receiver really gets.
+forward pass (straight-through gradient; saturating at ±65504, :func:`to_float16`, so bf16 or
+float32 values beyond float16's range stay finite), so the model trains on what the receiver
+really gets.
 
 Bits per agent per frame: ``(C/r) · H · W · bits(share_dtype)`` for every present non-ego agent
 (the whole dense message, no entropy coding); the ego's own feature is not transmitted (0 bits),
@@ -17,6 +19,15 @@ import torch
 from torch import nn
 
 _BITS = {"float16": 16, "float32": 32}
+FLOAT16_MAX = 65504.0
+
+
+def to_float16(msg: torch.Tensor) -> torch.Tensor:
+    """What a receiver gets of ``msg`` sent as float16, back in ``msg``'s dtype: rounded to
+    float16, saturating at ±65504 (the sender clamps what float16 cannot hold, so a large value
+    under bf16 or float32 never turns into inf on the wire). NaN stays NaN."""
+    # clamped in float32: bf16 cannot hold 65504 itself (it rounds it to 65536, beyond float16)
+    return msg.float().clamp(-FLOAT16_MAX, FLOAT16_MAX).to(torch.float16).to(msg.dtype)
 
 
 def _conv_bn_relu(c_in: int, c_out: int) -> nn.Sequential:
@@ -71,6 +82,6 @@ class Compression(nn.Module):
         if rows.numel():
             msg = self.encoder(out[rows])  # [n, C/r, H, W]: what goes on the wire
             if self.share_dtype == "float16":
-                msg = msg + (msg.half().float() - msg).detach()
+                msg = msg + (to_float16(msg) - msg).detach()
             out = out.index_copy(0, rows, self.decoder(msg))
         return out.view(b, a, c, h, w), self.bits(agent_mask, h, w)
