@@ -729,6 +729,35 @@ def test_batch_twins_take_one_pass_over_all_clouds(monkeypatch):
     assert all(torch.equal(a, b) for a, b in zip((v, bc, n), got, strict=True))
 
 
+@given(
+    st.lists(clouds(max_n=60, f=4), min_size=1, max_size=5),
+    st.integers(0, 2**31 - 1),
+)
+def test_the_packed_form_equals_the_batch_form(cloud_list, seed):
+    """``voxelize_dynamic_packed`` (the pillars' GPU path) on the concatenated clouds and their
+    cloud index gives ``voxelize_dynamic_batch``'s result, Rust and twin alike; and the pillars'
+    ``pack_clouds`` (no host read) packs exactly what ``split_clouds`` splits."""
+    from riskmm.models.pillars import pack_clouds, split_clouds
+
+    ts = [torch.from_numpy(x) for x in cloud_list]
+    want = ops.voxelize_dynamic_batch(ts, voxel_size=VS, pc_range=PR)
+    cat = torch.cat(ts)
+    cl = torch.cat([torch.full((len(t),), i, dtype=torch.int64) for i, t in enumerate(ts)])
+    got = ops.voxelize_dynamic_packed(cat, cl, len(ts), voxel_size=VS, pc_range=PR)
+    twin = ops.voxel._dynamic_packed_torch(cat, cl, VS, PR)
+    for a, b in ((got, want), (twin, want)):
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    # pack vs split on a shuffled, partly skipped set of clouds
+    rng = np.random.default_rng(seed)
+    n_c = len(ts) + 2
+    point_cloud = torch.from_numpy(rng.integers(0, n_c, len(cat)))
+    clouds_ = torch.from_numpy(np.sort(rng.choice(n_c, size=max(1, n_c // 2), replace=False)))
+    parts, _ = split_clouds(cat, point_cloud, clouds_)
+    pts, rank = pack_clouds(cat, point_cloud, clouds_)
+    torch.testing.assert_close(pts, torch.cat(parts), rtol=0, atol=0, equal_nan=True)
+    assert rank.tolist() == [i for i, p in enumerate(parts) for _ in range(len(p))]
+
+
 def test_batch_twins_syncs_do_not_grow_with_the_clouds():
     from riskmm.engine.syncs import CountSyncs
 

@@ -90,7 +90,7 @@ class MapEncoder(nn.Module):
         nh, dh = self.heads, c // self.heads
         idx = cell_index[:, self.map_rows][:, :, self.map_cols]  # [B, H, W, N_m]
         has = (idx >= 0) & (idx < polylines.shape[0])
-        if polylines.shape[0] == 0 or not bool(has.any()):
+        if polylines.shape[0] == 0:  # (cells without any polyline keep F_s below)
             return features
         tokens, centre = self.polyline_tokens(polylines, polyline_mask)
         safe = torch.where(has, idx, torch.zeros_like(idx))

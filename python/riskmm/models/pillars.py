@@ -45,6 +45,18 @@ def split_clouds(
     return list(torch.split(points[rows], sizes)), rows
 
 
+def pack_clouds(
+    points: torch.Tensor, point_cloud: torch.Tensor, clouds: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`split_clouds` without the host: ``(points [N', F], rank [N'])``, the points of the
+    clouds in ``clouds`` (ascending) concatenated cloud after cloud (their order within a cloud
+    kept) and each one's index into ``clouds``; no size leaves the device (the GPU path)."""
+    order = torch.argsort(point_cloud, stable=True)
+    pc = point_cloud[order]
+    keep = torch.isin(pc, clouds)
+    return points[order[keep]], torch.searchsorted(clouds, pc[keep])
+
+
 class PillarVFE(nn.Module):
     """Dynamic PillarVFE: points → pillar features → BEV canvas per active cloud.
 
@@ -79,10 +91,14 @@ class PillarVFE(nn.Module):
         clouds = active.nonzero().squeeze(1)  # [n] the clouds to encode
         n, c = clouds.numel(), self.out_channels
         kw = dict(voxel_size=self.voxel_size, pc_range=self.pc_range)
-        parts, _ = split_clouds(points, point_cloud, clouds)
-        pts = torch.cat(parts) if parts else points[:0]
         # coords [M, 4] (i, z, y, x) with i the index into `clouds`; pv [N'] pillar or -1.
-        coords, pv = ops.voxelize_dynamic_batch(parts, **kw)
+        if points.device.type == "cpu":
+            parts, _ = split_clouds(points, point_cloud, clouds)
+            pts = torch.cat(parts) if parts else points[:0]
+            coords, pv = ops.voxelize_dynamic_batch(parts, **kw)
+        else:  # packed: each point's cloud stays on the device (no host round trip)
+            pts, rank = pack_clouds(points, point_cloud, clouds)
+            coords, pv = ops.voxelize_dynamic_packed(pts, rank, n, **kw)
         m = coords.shape[0]
         feats = ops.point_features_dynamic(pts, pv, coords, **kw)  # [N', 10]
         order, counts = ops.pillar_segments(pv, m)  # points grouped by pillar

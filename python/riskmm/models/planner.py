@@ -162,15 +162,16 @@ class MPCPlanner(nn.Module):
         # every input of an unsolved problem, and torch.where picks the detached rollout. The
         # count reaches the run log through ``status`` (``plan_status``); the op's own warning is
         # silenced above because the caller handles the status.
+        # (No host read of whether any problem failed: the rollout is cheap and torch.where
+        # picks it only where one did.)
         bad = (status != STATUS_OK).to(x.device)
-        if bool(bad.any()):
-            s_cv = torch.cat([zero[:, None], constant_velocity_plan(speed, t - 1)[..., 0]], 1)
-            s_cv = s_cv + x0[:, :1]
-            z_t = torch.zeros_like(s_cv)
-            cv_x = torch.stack([s_cv, speed[:, None].expand(n, t), z_t, z_t], -1).detach()
-            m = bad[:, None, None]
-            x = torch.where(m, cv_x, x)
-            u = torch.where(m, torch.zeros_like(u), u)
+        s_cv = torch.cat([zero[:, None], constant_velocity_plan(speed, t - 1)[..., 0]], 1)
+        s_cv = s_cv + x0[:, :1]
+        z_t = torch.zeros_like(s_cv)
+        cv_x = torch.stack([s_cv, speed[:, None].expand(n, t), z_t, z_t], -1).detach()
+        m = bad[:, None, None]
+        x = torch.where(m, cv_x, x)
+        u = torch.where(m, torch.zeros_like(u), u)
         if self.frame == "route":  # (s, l, φ) along the route -> (x, y, yaw) in the own frame
             plan = frenet_to_cartesian(route, x[:, 1:, 0], x[:, 1:, 2], x[:, 1:, 3], ROUTE_SPACING)
         else:
@@ -257,8 +258,6 @@ def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
         flag = (ttc < TTC_THRESHOLD) & (lateral < LATERAL_THRESHOLD)
         flag[..., 0] = False
         flag = flag.to(plan.device)
-    if not bool(flag.any()):
-        return plan.sum() * 0
 
     def velocity(p, valid):  # [..., T, 2] -> the op's finite differences
         v = (p[..., 1:, :] - p[..., :-1, :]) / DT

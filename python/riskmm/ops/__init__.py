@@ -23,6 +23,7 @@ from riskmm.ops.voxel import (
     voxelize_batch,
     voxelize_dynamic,
     voxelize_dynamic_batch,
+    voxelize_dynamic_packed,
     voxelize_dynamic_torch,
     voxelize_torch,
 )
@@ -50,6 +51,7 @@ __all__ = [
     "voxelize_batch",
     "voxelize_dynamic",
     "voxelize_dynamic_batch",
+    "voxelize_dynamic_packed",
     "voxelize_dynamic_torch",
     "voxelize_torch",
 ]

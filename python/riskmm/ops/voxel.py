@@ -392,6 +392,43 @@ def voxelize_dynamic_batch(
     return torch.from_numpy(c), torch.from_numpy(pv)
 
 
+def voxelize_dynamic_packed(
+    points: torch.Tensor,
+    cloud: torch.Tensor,
+    n_clouds: int,
+    *,
+    voxel_size: Sequence[float],
+    pc_range: Sequence[float],
+) -> DynamicVoxels:
+    """:func:`voxelize_dynamic_batch` of ``n_clouds`` clouds given packed: ``points [N, F]`` the
+    clouds concatenated, ``cloud [N]`` int64 each point's cloud (non-decreasing, in ``[0,
+    n_clouds)``). The same result as the batch form of the split clouds; on a GPU it needs no
+    host round trip (the twin reads ``cloud`` where it lives; the batch form would rebuild it on
+    the host from the clouds' sizes), on the CPU the clouds go to Rust as the batch form's."""
+    pts = _check_points(points)
+    vs, pr = _config(voxel_size, pc_range)
+    cl = as_tensor(cloud, "cloud")
+    if cl.dtype != torch.int64 or cl.shape != (pts.shape[0],):
+        raise ValueError(
+            f"cloud: expected [{pts.shape[0]}] int64, got {cl.dtype} {tuple(cl.shape)}"
+        )
+    if cl.device != pts.device:
+        raise ValueError(f"cloud: is on {cl.device}, points on {pts.device}")
+    if pts.device.type == "cpu" or not _one_key(n_clouds, vs, pr):
+        sizes = torch.bincount(cl, minlength=n_clouds)[:n_clouds].tolist()
+        return voxelize_dynamic_batch(list(torch.split(pts, sizes)), voxel_size=vs, pc_range=pr)
+    return _dynamic_packed_torch(pts, cl, vs, pr)
+
+
+def _dynamic_packed_torch(pts, cloud, vs, pr) -> DynamicVoxels:
+    """The packed twin (any device): the grid rule once over all points, voxels keyed by
+    (cloud, cell); no host round trip beyond the grid rule's own sizes."""
+    idx, vid, coords = _first_appearance(pts.detach(), vs, pr, cloud)
+    point_voxel = torch.full((pts.shape[0],), -1, dtype=torch.int64, device=pts.device)
+    point_voxel[idx] = vid
+    return coords.to(torch.int32), point_voxel
+
+
 def _check_clouds(clouds: object) -> list[torch.Tensor]:
     if isinstance(clouds, torch.Tensor | np.ndarray) or not isinstance(clouds, Sequence):
         raise TypeError("clouds: expected a list of [N, F] float32 tensors")
