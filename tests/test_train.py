@@ -112,6 +112,11 @@ def test_cosine_schedule_and_stage_plan():
     assert cosine_lr(0, 10, cfg) == pytest.approx(1e-3)
     assert cosine_lr(9, 10, cfg) == pytest.approx(5e-5)
     assert cosine_lr(5, 10, cfg) < cosine_lr(4, 10, cfg)
+    # stage 2's own peak (train.lr_stage2), stage 1 unchanged
+    two = load_config("demo", ["train.lr=1e-3", "train.lr_stage2=4e-3"])
+    assert cosine_lr(0, 10, two, stage=2) == pytest.approx(4e-3)
+    assert cosine_lr(9, 10, two, stage=2) == pytest.approx(4e-3 * two.train.lr_min_ratio)
+    assert cosine_lr(0, 10, two, stage=1) == pytest.approx(1e-3)
     assert stage_plan(cfg, 4) == [(1, 300), (2, 200)]
     e2e = load_config("demo", ["train.end_to_end=true", "train.epochs_stage1=2", *steps])
     assert stage_plan(e2e, 4) == [(2, 8 + 200)]

@@ -366,6 +366,7 @@ class TrainConfig:
     end_to_end: bool = False  # True: no stage 1, the whole pipeline from the start (Table III)
     batch_size: int = 2
     lr: float = 2e-4
+    lr_stage2: float | None = None  # stage 2's peak learning rate (None: lr)
     lr_min_ratio: float = 0.05  # cosine annealing floor, × lr
     weight_decay: float = 0.01
     warmup_steps: int = 0
@@ -444,6 +445,8 @@ class TrainConfig:
             if getattr(self, name) is not None:
                 _check_int(name, getattr(self, name), 1)
         _check_real("lr", self.lr, 0.0, strict=True)
+        if self.lr_stage2 is not None:
+            _check_real("lr_stage2", self.lr_stage2, 0.0, strict=True)
         _check_real("lr_min_ratio", self.lr_min_ratio, 0.0)
         if self.lr_min_ratio > 1:
             raise ValueError(f"lr_min_ratio: must be <= 1, got {self.lr_min_ratio!r}")

@@ -60,6 +60,8 @@ model:
   # alone: every planner row then affords three seeds.
   plan_frame: route
   occupancy_stage: 1
+  # ... and every planner (the CNNs too) reads each vehicle's acceleration beside its speed.
+  accel_input: true
   cost_param: residual
   risk_feature: attention
   risk_geometry: true
@@ -74,6 +76,9 @@ train:
   feature_cache: true
   batch_size: 2
   lr: 2.0e-3
+  # Stage 2 (the planning stage alone, on the frozen perception) at twice stage 1's peak: on the
+  # validate split 600 steps at 4e-3 came within 0.03 m of 1200 at 2e-3, at half the time.
+  lr_stage2: 4.0e-3
   checkpoint_every: 100
   in_memory: true
   num_workers: 0

@@ -162,16 +162,18 @@ def stage_plan(cfg: Config, batches_per_epoch: int) -> list[tuple[int, int]]:
     return [(1, n1), (2, n2)]
 
 
-def cosine_lr(stage_step: int, stage_steps: int, cfg: Config) -> float:
+def cosine_lr(stage_step: int, stage_steps: int, cfg: Config, stage: int = 1) -> float:
     """Learning rate of the ``stage_step``-th step (0-based) of a stage of ``stage_steps``:
-    linear warm-up, then cosine from ``lr`` down to ``lr_min_ratio × lr`` at the last step."""
+    linear warm-up, then cosine from the stage's peak (``train.lr``; in stage 2
+    ``train.lr_stage2`` where set) down to ``lr_min_ratio`` × that at the last step."""
     tc = cfg.train
-    lr_min = tc.lr * tc.lr_min_ratio
+    peak = tc.lr_stage2 if stage == 2 and exists(tc.lr_stage2) else tc.lr
+    lr_min = peak * tc.lr_min_ratio
     if stage_step < tc.warmup_steps:
-        return tc.lr * (stage_step + 1) / (tc.warmup_steps + 1)
+        return peak * (stage_step + 1) / (tc.warmup_steps + 1)
     span = max(stage_steps - 1 - tc.warmup_steps, 1)
     progress = min(max(stage_step - tc.warmup_steps, 0) / span, 1.0)
-    return lr_min + 0.5 * (tc.lr - lr_min) * (1.0 + math.cos(math.pi * progress))
+    return lr_min + 0.5 * (peak - lr_min) * (1.0 + math.cos(math.pi * progress))
 
 
 def _one_line(terms: dict[str, float]) -> str:
@@ -830,7 +832,7 @@ class _Run:
         and checkpoints where they fall."""
         st = self.state
         stage, stage_steps = st.plan[st.stage_idx]
-        lr = cosine_lr(st.stage_step, stage_steps, self.cfg)
+        lr = cosine_lr(st.stage_step, stage_steps, self.cfg, stage)
         for group in st.optimizer.param_groups:
             group["lr"] = lr
         batch = self.next_batch()
