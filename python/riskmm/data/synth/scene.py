@@ -233,10 +233,24 @@ class SimulatedScene:
     frames: list[tuple[int, list[LabelledObject]]]
 
 
-def simulate_scene(kind: str, seed: int, index: int, cfg: SynthConfig) -> SimulatedScene:
-    """Builds the network, simulates the traffic (warm-up, then the recording window) and picks
-    the CAVs; deterministic in ``(seed, index, kind, cfg)``. ``frames`` holds the key frames
-    (``ts % 5 == 0``), or every raw 10 Hz frame with ``cfg.raw_frames``."""
+@dataclass
+class SceneSetup:
+    """A scene at the start of its recording window: the network, its traffic after the warm-up
+    with the two CAVs chosen and marked (track ids 1 and 2), the four agents' sensors, the
+    occluders, and the window's length in 10 Hz steps. What :func:`simulate_scene` records and
+    the closed-loop world (``riskmm.drive``) drives, from the same rules."""
+
+    net: object
+    traffic: Traffic
+    agents: list[AgentSensor]
+    buildings: np.ndarray
+    building_reflectivity: np.ndarray
+    n_steps: int
+
+
+def setup_scene(kind: str, seed: int, index: int, cfg: SynthConfig) -> SceneSetup:
+    """Builds the network, simulates the warm-up and picks the CAVs; deterministic in ``(seed,
+    index, kind, cfg)``."""
     rng = np.random.default_rng([seed, index])
     net = build_network(kind, rng)
     traffic = Traffic(net, rng, cfg.traffic)
@@ -258,13 +272,64 @@ def simulate_scene(kind: str, seed: int, index: int, cfg: SynthConfig) -> Simula
     for agent_id, i in zip((1, 2), cav_idx, strict=True):
         traffic.vehicles[i].track_id = agent_id
         traffic.vehicles[i].is_cav = True
+    return SceneSetup(net, traffic, agents, buildings, b_refl, n_steps)
+
+
+def simulate_scene(kind: str, seed: int, index: int, cfg: SynthConfig) -> SimulatedScene:
+    """Builds the network, simulates the traffic (warm-up, then the recording window) and picks
+    the CAVs; deterministic in ``(seed, index, kind, cfg)``. ``frames`` holds the key frames
+    (``ts % 5 == 0``), or every raw 10 Hz frame with ``cfg.raw_frames``."""
+    st = setup_scene(kind, seed, index, cfg)
     frames = []
-    for ts in range(n_steps + 1):
+    for ts in range(st.n_steps + 1):
         if cfg.raw_frames or ts % KEY_STEP == 0:
-            frames.append((ts, traffic.objects()))
-        if ts < n_steps:
-            traffic.step()
-    return SimulatedScene(net, agents, buildings, b_refl, frames)
+            frames.append((ts, st.traffic.objects()))
+        if ts < st.n_steps:
+            st.traffic.step()
+    return SimulatedScene(st.net, st.agents, st.buildings, st.building_reflectivity, frames)
+
+
+def agent_pose(agent: AgentSensor, by_id: dict[int, LabelledObject]) -> list[float]:
+    """The LiDAR pose (``lidar_pose``: x, y, z, roll, yaw, pitch; degrees) of ``agent`` among the
+    objects of a frame: a CAV's sits 0.3 m above its box, an infrastructure unit's is fixed."""
+    if agent.track_id is None:
+        return list(agent.pose)
+    o = by_id[agent.track_id]
+    return [o.x, o.y, o.height + 0.3, 0.0, _deg(o.yaw), 0.0]
+
+
+def cast_agent(
+    agent: AgentSensor,
+    pose: list[float],
+    objects: list[LabelledObject],
+    buildings: np.ndarray,
+    building_reflectivity: np.ndarray,
+    beams: torch.Tensor,
+    seed: int,
+) -> np.ndarray:
+    """One agent's LiDAR sweep ``[N, 4]`` float32 (sensor frame) from ``pose`` against every
+    object but its own vehicle and the occluders; ``seed`` the range noise's."""
+    others = [o for o in objects if o.track_id != agent.track_id]
+    boxes = np.concatenate(
+        [np.array([o.box() for o in others], dtype=np.float32).reshape(-1, 7), buildings]
+    )
+    refl = np.concatenate(
+        [np.array([o.reflectivity for o in others], dtype=np.float32), building_reflectivity]
+    )
+    points = raycast_lidar(
+        torch.from_numpy(x_to_world(pose)),
+        beams,
+        agent.sensor.azimuths,
+        agent.sensor.max_range,
+        torch.from_numpy(boxes),
+        ground_z=0.0,
+        reflectivity=torch.from_numpy(refl),
+        ground_reflectivity=0.25,
+        range_noise=agent.sensor.range_noise,
+        min_range=1.0,
+        seed=seed,
+    )
+    return points.numpy()
 
 
 def generate_scene(
@@ -291,40 +356,15 @@ def generate_scene(
     for ts, objects in sim.frames:
         by_id = {o.track_id: o for o in objects}
         for a in agents:
-            if a.track_id is not None:
-                o = by_id[a.track_id]
-                pose = [o.x, o.y, o.height + 0.3, 0.0, _deg(o.yaw), 0.0]
-            else:
-                pose = a.pose
+            pose_r = [_r(v) for v in agent_pose(a, by_id)]  # cast from the pose as written
+            seed_a = _noise_seed(seed, index, a.agent_id, ts)
+            points = cast_agent(a, pose_r, objects, buildings, b_refl, beams[id(a.sensor)], seed_a)
             others = [o for o in objects if o.track_id != a.track_id]
-            boxes = np.concatenate(
-                [
-                    np.array([o.box() for o in others], dtype=np.float32).reshape(-1, 7),
-                    buildings,
-                ]
-            )
-            refl = np.concatenate(
-                [np.array([o.reflectivity for o in others], dtype=np.float32), b_refl]
-            )
-            pose_r = [_r(v) for v in pose]  # cast from the pose as written
-            points = raycast_lidar(
-                torch.from_numpy(x_to_world(pose_r)),
-                beams[id(a.sensor)],
-                a.sensor.azimuths,
-                a.sensor.max_range,
-                torch.from_numpy(boxes),
-                ground_z=0.0,
-                reflectivity=torch.from_numpy(refl),
-                ground_reflectivity=0.25,
-                range_noise=a.sensor.range_noise,
-                min_range=1.0,
-                seed=_noise_seed(seed, index, a.agent_id, ts),
-            )
             near = [
                 o for o in others if math.hypot(o.x - pose_r[0], o.y - pose_r[1]) <= cfg.label_range
             ]
             stem = scen / str(a.agent_id) / f"{ts:06d}"
             stem.with_suffix(".yaml").write_text(_yaml_frame(pose_r, near))
-            _write_pcd(stem.with_suffix(".pcd"), points.numpy())
+            _write_pcd(stem.with_suffix(".pcd"), points)
     (scen / MARKER).write_text(f"riskmm synth scene {name} (seed {seed}, index {index})\n")
     return scen
