@@ -51,7 +51,7 @@ MARKER = ".riskmm_demo.json"
 #: row -> (config overrides, the perception it plans on: its own stage 1 or riskmm's)
 ROWS = {
     "riskmm": ((), "riskmm"),
-    "riskmm_star": (("model.collision_penalty=1.0",), "riskmm"),
+    "riskmm_star": (("model.collision_penalty=0.3",), "riskmm"),  # chosen on validate
     "ego_only": (("model.fusion=none",), "ego_only"),
     "cnn_planner": (("model.planner=cnn",), "riskmm"),
     "cnn_residual": (("model.planner=cnn_residual",), "riskmm"),

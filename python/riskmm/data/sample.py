@@ -201,6 +201,17 @@ def load_scene_map(path: str | os.PathLike, n_waypoints: int, spacing: float) ->
     return segs
 
 
+def crop_box(cfg: SampleConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)`` float32 (x, y, z): the voxel grid of ``cfg.pc_range`` / ``voxel_size`` with a
+    margin of 0.1 % of a voxel, the box a sample's points are cropped to (module docstring)."""
+    pc = np.asarray(cfg.pc_range, np.float64)
+    vs = np.asarray(cfg.voxel_size, np.float64)
+    cells = np.round((pc[3:] - pc[:3]) / vs)
+    lo = (pc[:3] - 1e-3 * vs).astype(np.float32)
+    hi = (pc[:3] + cells * vs + 1e-3 * vs).astype(np.float32)
+    return lo, hi
+
+
 _LANE_CACHE: OrderedDict[tuple, LaneGraph] = OrderedDict()
 
 
@@ -363,11 +374,7 @@ class V2XSampleDataset(Dataset):
             )
         self._maps: dict[int, MapSegments] = {}  # scene -> its segments (this process)
         # The voxel grid the points are cropped to (module docstring, LiDAR).
-        pc = np.asarray(cfg.pc_range, np.float64)
-        vs = np.asarray(cfg.voxel_size, np.float64)
-        cells = np.round((pc[3:] - pc[:3]) / vs)
-        self._grid_lo = (pc[:3] - 1e-3 * vs).astype(np.float32)
-        self._grid_hi = (pc[:3] + cells * vs + 1e-3 * vs).astype(np.float32)
+        self._grid_lo, self._grid_hi = crop_box(cfg)
 
     def _preload(self, frames: dict[int, _AgentFrames], ego: int, t: int, bad: list[str]) -> None:
         """Parses the frames sample (ego, t) reads from the agents' files (bad ones are dropped

@@ -93,6 +93,10 @@ class Vehicle:
     is_cav: bool = False
     entered: float | None = None  # time the front crossed the stop / yield line
     arrived: float | None = None  # time the front came within ARRIVED metres of that line
+    # Driven from outside (the closed-loop world's ego, riskmm.drive): its pose (x, y, yaw) is
+    # given and the IDM does not move it; ``s`` is then its projection onto its route and ``v``
+    # its speed, which the other vehicles' car following and yielding read as for any vehicle.
+    pose: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -285,9 +289,10 @@ class Traffic:
         """Advances every object ``dt`` seconds (vehicles, then pedestrians; spawns and exits)."""
         acc = self._accelerations()
         for veh, a in zip(self.vehicles, acc, strict=True):
-            v_new = max(veh.v + a * dt, 0.0)
-            veh.s += 0.5 * (veh.v + v_new) * dt
-            veh.v = v_new
+            if veh.pose is None:  # a driven vehicle moves by its driver (Vehicle.pose)
+                v_new = max(veh.v + a * dt, 0.0)
+                veh.s += 0.5 * (veh.v + v_new) * dt
+                veh.v = v_new
             s_in = self.net.routes[veh.route].s_in
             if veh.arrived is None and veh.s + veh.length / 2 >= s_in - ARRIVED:
                 veh.arrived = self.time
@@ -365,6 +370,8 @@ class Traffic:
         return bool(np.any((lx < half_l) & (ly < half_w)))
 
     def _vehicle_xy(self, v: Vehicle) -> tuple[float, float, float]:
+        if v.pose is not None:
+            return v.pose
         return self.net.routes[v.route].pose_at(v.s)
 
     def _accelerations(self) -> list[float]:
