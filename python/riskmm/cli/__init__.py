@@ -1,6 +1,7 @@
 """The ``riskmm`` command line: one entry point (:func:`main`), one module per command
-(``synth``, ``train``, ``eval``, ``viz``, ``demo``), one error printer (:mod:`riskmm.cli._errors`:
-every user-caused failure is one line with exit code 2, 3, 130 or 143)."""
+(``synth``, ``train``, ``eval``, ``viz``, ``demo``, ``drive``), one error printer
+(:mod:`riskmm.cli._errors`: every user-caused failure is one line with exit code 2, 3, 130 or
+143)."""
 
 from __future__ import annotations
 
@@ -25,13 +26,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"riskmm {riskmm.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    from riskmm.cli import demo, eval, synth, train, viz
+    from riskmm.cli import demo, drive, eval, synth, train, viz
 
     synth.add_parser(sub)
     train.add_parser(sub)
     eval.add_parser(sub)
     viz.add_parser(sub)
     demo.add_parser(sub)
+    drive.add_parser(sub)
     return parser
 
 

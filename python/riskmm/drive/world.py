@@ -47,7 +47,6 @@ from riskmm.data.synth.scene import (
     setup_scene,
 )
 from riskmm.data.synth.traffic import DT, LabelledObject
-from riskmm.data.transforms import se2
 from riskmm.ops.lidar import uniform_beams
 
 EGO_ID = 1  # the ego is CAV 1 (track id = agent id)
@@ -338,9 +337,10 @@ def project_onto(points: np.ndarray, s: np.ndarray, xy: np.ndarray) -> float:
 def plan_to_world(plan: np.ndarray, state: np.ndarray) -> np.ndarray:
     """An ego-frame plan ``[K, 3]`` (x, y, yaw) made at ``state`` (x, y, yaw, v) -> world poses
     ``[K+1, 3]`` with the current pose first."""
-    t = se2(state[0], state[1], state[2])
-    xy = np.asarray(plan, np.float64)[:, :2] @ t[:2, :2].T + t[:2, 2]
-    yaw = np.asarray(plan, np.float64)[:, 2] + state[2]
+    p = np.asarray(plan, np.float64)
+    c, s = math.cos(state[2]), math.sin(state[2])
+    xy = np.stack([state[0] + c * p[:, 0] - s * p[:, 1], state[1] + s * p[:, 0] + c * p[:, 1]], 1)
+    yaw = p[:, 2] + state[2]
     return np.concatenate([state[None, :3], np.concatenate([xy, yaw[:, None]], 1)])
 
 
