@@ -74,6 +74,20 @@ def _check_report(out, seeds):
     for p in paths:
         assert (out / p).stat().st_size > 5000, p
         assert f"]({p})" in md
+    cl = rep["closed_loop"]
+    assert set(cl["policies"]) == {
+        "expert",
+        "route_cv",
+        "constant_velocity",
+        "riskmm",
+        "riskmm_star",
+        "ego_only",
+        "cnn_residual",
+    }
+    for p in cl["policies"].values():
+        assert {"collision", "progress", "score", "score_ci95"} <= set(p["aggregate"])
+    assert {"riskmm collision < ego_only", "riskmm_star collision < riskmm"} <= set(cl["orderings"])
+    assert (out / "closed_loop.json").is_file() and "## Closed loop" in md
     sw = rep["sweep"]
     assert set(sw["clean"]) == {"riskmm", "ego_only"}
     assert sw["pos_noise_std"]["copied"] == ["ego_only"] and sw["delay_ms"]["copied"] == []

@@ -26,8 +26,12 @@ test is read once, here, for the report.
    AP and the occupancy metrics (one perception per row, the same for every seed) from the
    bootstrap over scenes. Each expected ordering is decided by the paired interval of its
    difference (the same draws for both rows): "held" only when it excludes 0.
-7. Latency (batch 1, the full model), the robustness sweep (paper Fig. 5), figures, and
-   ``DIR/report.md`` / ``report.json`` / ``figures/``.
+7. Latency (batch 1, the full model), the robustness sweep (paper Fig. 5), figures.
+8. Closed loop (DESIGN §9): riskmm, riskmm_star, ego_only, cnn_residual (first seed), route_cv,
+   constant_velocity and the expert drive ``closed_loop_scenes`` worlds of a held-out
+   synthesis seed; collision, progress, score with intervals over episodes and the paired
+   orderings (``DIR/closed_loop.json``).
+9. ``DIR/report.md`` / ``report.json`` / ``figures/``.
 
 ``--quick`` (CI, a few minutes on 2 cores): a handful of scenes and steps, two seeds, 50
 resamples; its numbers only show that everything runs.
@@ -80,6 +84,8 @@ class DemoSettings:
     seeds: tuple[int, ...] = (0, 1, 2)  # stage-2 seeds of every planner row
     sweep_every: int = 1  # the robustness sweep evaluates every n-th test sample
     latency_samples: int = 16  # test samples timed at batch 1 (the full model)
+    closed_loop_scenes: int = 12  # closed-loop episodes per policy (held-out synthesis seed)
+    closed_loop_horizon_s: float = 8.0
 
 
 FULL = DemoSettings(
@@ -129,6 +135,8 @@ QUICK = DemoSettings(
     n_boot=50,
     seeds=(0, 1),
     latency_samples=2,
+    closed_loop_scenes=2,
+    closed_loop_horizon_s=1.5,
 )
 
 
@@ -269,6 +277,8 @@ def run_demo(
 
     plot_sweep(report["sweep"], figures / "robustness.png")
     report["figures"]["robustness"] = "figures/robustness.png"
+    with st.timed("closed_loop"):
+        report["closed_loop"] = _closed_loop(st)
     st.timing["total"] = time.perf_counter() - t_all
     report["timing_s"] = st.timing
     _write(st, report)
@@ -578,6 +588,60 @@ def _sweep(st: _Study, base: Config) -> dict:
     )
     sw["samples"] = len(keep)
     return sw
+
+
+#: The closed-loop section (issue 21): rows, and the learned ones' first seed.
+CLOSED_LOOP_ROWS = ("riskmm", "riskmm_star", "ego_only", "cnn_residual")
+CLOSED_LOOP_RULES = ("route_cv", "constant_velocity")
+
+
+def _closed_loop(st: _Study) -> dict:
+    """Every closed-loop row on ``closed_loop_scenes`` worlds of a synthesis seed no training
+    scene used (``st.seed + 1000``), ``closed_loop_horizon_s`` each (DESIGN §9); the first
+    episode of riskmm animated."""
+    from riskmm.drive import Driver, DriverPolicy, RulePolicy
+    from riskmm.drive.closed_loop import (
+        CLOSED_LOOP_CLAIMS,
+        animate,
+        closed_loop_report,
+        episode_scenes,
+        run_policies,
+        synth_for_drive,
+    )
+
+    first = st.s.seeds[0]
+    policies: dict = {"expert": "expert"}
+    for name in CLOSED_LOOP_RULES:
+        policies[name] = RulePolicy(name)
+    for row in CLOSED_LOOP_ROWS:
+        model, cfg, _ = st.models[row][first]
+        policies[row] = DriverPolicy(Driver(model, cfg, st.dist.device))
+    synth = synth_for_drive(st.s.beams, st.s.azimuths, st.s.warmup_s)
+    scenes = episode_scenes(st.s.closed_loop_scenes, st.seed + 1000)
+    st.say(f"closed loop: {len(scenes)} episodes of {st.s.closed_loop_horizon_s:g} s per policy")
+    eps = run_policies(
+        scenes,
+        policies,
+        synth,
+        st.s.closed_loop_horizon_s,
+        progress=st.progress,
+        keep_frames=lambda name, i: name == "riskmm" and i == 0,
+    )
+    settings = {
+        "scenes": len(scenes),
+        "seed": st.seed + 1000,
+        "horizon_s": st.s.closed_loop_horizon_s,
+        "stage2_seed": first,
+    }
+    rep = closed_loop_report(eps, settings, CLOSED_LOOP_CLAIMS)
+    (st.out / "closed_loop.json").write_text(json.dumps(rep, indent=2))
+    ep = eps["riskmm"][0]
+    if ep.frames:
+        animate(
+            ep, st.out / "figures" / "closed_loop_riskmm.gif", st.models["riskmm"][first][0].grid
+        )
+        rep["gif"] = "figures/closed_loop_riskmm.gif"
+    return rep
 
 
 def _write(st: _Study, report: dict) -> None:

@@ -297,6 +297,41 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
         "pose noise cannot reach it, so on those axes its curve is its clean value (dashed); on "
         "the delay axis it is evaluated, since a delay changes which agents contribute labels.",
         "",
+    ]
+    cl = rep.get("closed_loop")
+    if cl:
+        from riskmm.drive.closed_loop import closed_loop_table
+
+        cs = cl["settings"]
+        lines += [
+            "## Closed loop (DESIGN §9)",
+            "",
+            f"Each policy drives the ego (CAV 1) in {cs['scenes']} synthesised worlds of a "
+            f"synthesis seed no training scene used ({cs['seed']}), {cs['horizon_s']:g} s each "
+            "(or until a collision or leaving the road): the ego moves by the kinematic bicycle "
+            "model, tracking its plan (replanned at 2 Hz) at 10 Hz; every other road user moves "
+            "by the generator's rules and reacts to it; LiDAR is ray-cast from the true poses at "
+            "every key frame. The learned rows are their first stage-2 seed; `expert` is the "
+            "generator's own driver (the recorded log). Means over episodes, 95 % bootstrap "
+            "intervals over episodes; `progress` is along the ego's route relative to the "
+            "expert's, `score` = (1 − at-fault collision)(1 − drivable)(5·progress + 5·ttc_ok + "
+            "2·comfort)/12 (NAVSIM's PDMS form).",
+            "",
+            closed_loop_table(cl),
+            "",
+            "| claim | difference | 95 % interval | verdict |",
+            "|---|---|---|---|",
+        ]
+        for k, v in cl.get("orderings", {}).items():
+            verdict = "**held**" if v["held"] else "not shown"
+            lines.append(
+                f"| {k} | {_num(v['diff'])} | [{_num(v['ci95'][0])}, {_num(v['ci95'][1])}] "
+                f"| {verdict} |"
+            )
+        if cl.get("gif"):
+            lines += ["", f"![closed loop]({cl['gif']})"]
+        lines += [""]
+    lines += [
         "## Timing (s)",
         "",
         "| stage | seconds |",
