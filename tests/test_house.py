@@ -122,9 +122,32 @@ def test_set_takes_several_pairs_after_one_flag():
     assert a.set == ["a=1", "b=2", "c=3"]
 
 
+@pytest.mark.parametrize("ignored", [False, True], ids=["runner-default", "runner-ignores"])
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_a_signal_during_synth_is_one_line_with_its_exit_code(tmp_path, sig, code):
-    proc = subprocess.Popen(
+def test_a_signal_during_synth_is_one_line_with_its_exit_code(tmp_path, sig, code, ignored):
+    """Also when the test runner itself ignores the signal (a background job of a
+    non-interactive shell ignores SIGINT): the child gets the default disposition back."""
+    from _signals import default_signals
+
+    old = signal.signal(sig, signal.SIG_IGN) if ignored else None
+    try:
+        proc = _synth_child(tmp_path, default_signals)
+    finally:
+        if ignored:
+            signal.signal(sig, old)
+    # Wait until the command runs (the data folder appears), then signal it.
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "d").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err[-2000:]
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("riskmm synth: "), err[-2000:]
+
+
+def _synth_child(tmp_path, preexec):
+    return subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -140,16 +163,8 @@ def test_a_signal_during_synth_is_one_line_with_its_exit_code(tmp_path, sig, cod
         stdout=subprocess.PIPE,
         text=True,
         env=ENV,
+        preexec_fn=preexec,
     )
-    # Wait until the command runs (the data folder appears), then signal it.
-    deadline = time.monotonic() + 120
-    while not (tmp_path / "d").exists() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == code, err[-2000:]
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("riskmm synth: "), err[-2000:]
 
 
 def test_the_worker_loader_gives_the_in_memory_batches_in_every_pass(tmp_path_factory):

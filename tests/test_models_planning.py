@@ -237,9 +237,18 @@ def test_an_infeasible_vehicle_gives_finite_gradients():
     f_r = torch.randn(3, 8)
     # Vehicle 1 starts 5 m/s above v_max and may brake at 0.5 m/s² only: infeasible.
     speed = torch.tensor([5.0, cfg.v_max + 5.0, 8.0])
+    from riskmm.engine.runlog import mpc_failure_count
+    from riskmm.ops import mpc_failures
+
+    mpc_failures(reset=True)
     out = pl(cm(f_r), speed, torch.tensor([[4.5, 1.8]] * 3))
     assert out["status"].tolist()[1] != 0 and out["status"][[0, 2]].tolist() == [0, 0]
-    assert int((out["status"] != 0).sum()) == 1  # the one count the run log reads
+    # The failure counters: the op's process-wide ones (3 problems, 1 unsolved, counted once)
+    # and the one the run log reads from the planner's outputs.
+    counts = mpc_failures(reset=True)
+    assert counts["problems"] == 3
+    assert counts["infeasible"] + counts["max_iter"] + counts["not_pd"] == 1
+    assert mpc_failure_count({"plan_status": out["status"]}) == 1.0
     assert bool(torch.isfinite(out["plan"]).all())
     torch.testing.assert_close(out["plan"][1], constant_velocity_plan(speed[1:2])[0])
     target = constant_velocity_plan(speed) + 0.3
@@ -558,3 +567,30 @@ def test_interpret_gives_per_sample_numpy_arrays():
         assert d["plan"].shape == (v, 6, 3)
         np.testing.assert_array_equal(d["veh_ids"], batch["veh_ids"][b][:v].numpy())
     assert float(res[0]["Q"].min()) >= 0
+
+
+@pytest.mark.parametrize("backend", ["torch", "rust"])
+def test_the_configured_mpc_backend_is_the_one_called(backend, monkeypatch):
+    """model.mpc_backend=torch / rust: the planner's solves go to that backend (calls counted),
+    never to the other."""
+    import riskmm.ops.mpc.solve as solve_mod
+
+    calls = {"torch": 0, "rust": 0}
+    real = {"torch": solve_mod.solve_torch, "rust": solve_mod.solve_rust}
+
+    def counting(name):
+        def f(*a, **k):
+            calls[name] += 1
+            return real[name](*a, **k)
+
+        return f
+
+    monkeypatch.setattr(solve_mod, "solve_torch", counting("torch"))
+    monkeypatch.setattr(solve_mod, "solve_rust", counting("rust"))
+    cfg = ModelConfig(mpc_backend=backend, relinearize=True)
+    torch.manual_seed(0)
+    cm = CostMap(8, hidden=16)
+    speed = torch.tensor([5.0, 3.0])
+    MPCPlanner(cfg)(cm(torch.randn(2, 8)), speed, torch.tensor([[4.5, 1.8]] * 2))
+    other = "rust" if backend == "torch" else "torch"
+    assert calls[backend] == 2 and calls[other] == 0  # two solves: relinearized

@@ -135,12 +135,27 @@ def test_the_warm_start_loads_every_perception_tensor_and_refuses_a_partial_one(
     torch.manual_seed(5)
     for p in src.parameters():  # make the two differ everywhere
         p.data.normal_()
+    fresh = {k: v.clone() for k, v in dst.state_dict().items()}
     loaded = load_init_state(dst, src.state_dict())
     own = dst.state_dict()
+    prefixes = tuple(f"{m}." for m in dst.PERCEPTION)
     for name, t in src.state_dict().items():
-        if name.startswith(tuple(f"{m}." for m in RiskMM.PERCEPTION)):
+        if name.startswith(prefixes):
             assert name in loaded
             torch.testing.assert_close(own[name], t, rtol=0, atol=0)
+    # every other tensor keeps the run's own fresh initialisation, bit for bit
+    rest = [k for k in own if not k.startswith(prefixes)]
+    assert rest and not set(rest) & set(loaded)
+    for name in rest:
+        assert torch.equal(own[name], fresh[name]), name
+    # with the occupancy heads in the perception (model.occupancy_stage=1) they are loaded too
+    dst1, _ = _model(["model.occupancy_stage=1"])
+    src1, _ = _model(["model.occupancy_stage=1"])
+    for p in src1.parameters():
+        p.data.normal_()
+    loaded1 = load_init_state(dst1, src1.state_dict())
+    assert any(k.startswith("occupancy_head.") for k in loaded1)
+    assert not any(k.startswith(("risk_map.", "cost_map.")) for k in loaded1)
     partial = {k: v for k, v in src.state_dict().items() if not k.startswith("backbone.")}
     with pytest.raises(ValueError, match="lacks the perception tensor backbone"):
         load_init_state(dst, partial)

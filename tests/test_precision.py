@@ -185,7 +185,8 @@ def test_precision_settings():
 
 def test_the_training_loop_runs_both_stages_in_bf16(tmp_path):
     """train.precision=bf16 through riskmm.engine.train (autocast on the CPU) on the real model:
-    every logged loss finite, and within 10 % of the fp32 run's after the same steps."""
+    bf16 was used (the backbone's output dtype inside the loop's forward), every logged loss
+    finite, and within 10 % of the fp32 run's after the same steps."""
     import json
 
     from riskmm.engine import train
@@ -206,7 +207,19 @@ def test_the_training_loop_runs_both_stages_in_bf16(tmp_path):
             for b in lists:
                 yield self.batch(b)
 
-    logs = {}
+    logs, seen = {}, {}
+
+    def factory_for(precision):
+        def factory(cfg):
+            from riskmm.models import build_model
+
+            model = build_model(cfg)
+            dtypes = seen.setdefault(precision, set())
+            model.backbone.register_forward_hook(lambda m, a, out: dtypes.add(out.dtype))
+            return model
+
+        return factory
+
     for precision in ("fp32", "bf16"):
         cfg = load_config(
             "demo",
@@ -221,8 +234,18 @@ def test_the_training_loop_runs_both_stages_in_bf16(tmp_path):
             ],
         )
         run = tmp_path / precision
-        train(cfg, run, data=Toy(cfg), progress=False, handle_signals=False)
+        train(
+            cfg,
+            run,
+            data=Toy(cfg),
+            progress=False,
+            handle_signals=False,
+            model_factory=factory_for(precision),
+        )
         logs[precision] = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines()]
+    # bf16 really ran: the backbone's convolutions computed in bf16 inside the loop's forward
+    # (the frozen perception's F_p cache is filled outside autocast, in float32)
+    assert torch.bfloat16 in seen["bf16"] and seen["fp32"] == {torch.float32}
     assert [r["stage"] for r in logs["bf16"]] == [1, 1, 2, 2]
     for a, b in zip(logs["fp32"], logs["bf16"], strict=True):
         assert math.isfinite(b["loss"]) and b["grad_norm"] is not None

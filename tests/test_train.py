@@ -18,6 +18,7 @@ import pytest
 import torch
 
 import riskmm
+from _signals import default_signals
 from _standin import standin_factory
 from _tiny_data import tiny_synth
 from riskmm.cli import build_parser
@@ -139,6 +140,7 @@ def _stopped_run(data, run: Path, sig: int, *extra: str) -> tuple[subprocess.Pop
         env=ENV,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,  # whatever the runner ignores (tests/_signals.py)
     )
     try:
         _wait_for_steps(run, 9, proc)
@@ -288,6 +290,48 @@ def test_validation_logs_metrics_keeps_best_pt_and_leaves_training_unchanged(
     assert b"val/ade" in events and b"val/ap@0.5" in events
 
 
+def test_best_pt_is_not_the_last_checkpoint_when_validation_gets_worse(
+    data_val, tmp_path, monkeypatch
+):
+    """A run whose validation ADE improves, then gets worse at the end (scripted: 3, 2, 1, 4 at
+    steps 2, 4, 6, 8): best.pt must hold the model validated at step 6 (tensor for tensor),
+    which is not the last one."""
+    import riskmm.engine.evaluation as ev
+    from riskmm.engine import train
+
+    real = ev.evaluate
+    script = iter([3.0, 2.0, 1.0, 4.0])
+    seen = []  # the model's state at each validation
+
+    def scripted(model, *args, **kwargs):
+        seen.append({k: v.detach().clone() for k, v in model.state_dict().items()})
+        out = real(model, *args, **kwargs)
+        out["metrics"]["ade"] = next(script)
+        return out
+
+    monkeypatch.setattr(ev, "evaluate", scripted)
+    cfg = load_config(
+        "demo",
+        [
+            "train.steps_stage1=4",
+            "train.steps_stage2=4",
+            "train.batch_size=2",
+            "train.checkpoint_every=100",
+            "train.num_threads=1",
+            "train.eval_every=2",
+        ],
+    )
+    run = tmp_path / "validated"
+    train(cfg, run, data_dir=data_val, model_factory=standin_factory, progress=False)
+    best = load_checkpoint(run / "checkpoints" / "best.pt")
+    last = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert len(seen) == 4 and best["step"] == 6 and last["step"] == 8
+    assert best["best"] == {"metric": "ade", "value": 1.0, "step": 6}
+    assert all(torch.equal(best["model"][k], seen[2][k]) for k in best["model"])
+    assert all(torch.equal(last["model"][k], seen[3][k]) for k in last["model"])
+    assert any(not torch.equal(best["model"][k], last["model"][k]) for k in best["model"])
+
+
 def test_resume_restores_the_best_value(data_val, validated, uninterrupted, tmp_path):
     # ap@0.3 hardly moves on the tiny set: ties keep the earliest checkpoint, and a resume that
     # forgot the best value would take its first evaluation after the stop (step 12) instead.
@@ -367,7 +411,7 @@ def test_init_starts_a_fresh_run_from_the_checkpoints_weights(
     assert code == 0, err
     log = _log(run)
     assert [(r["step"], r["stage"]) for r in log] == [(1, 2), (2, 2)]
-    assert log[0]["lr"] == pytest.approx(2e-3)  # a fresh schedule
+    assert log[0]["lr"] == pytest.approx(4e-3)  # a fresh schedule (the demo's lr_stage2)
     ck, ref = load_checkpoint(run / "checkpoints" / "last.pt"), load_checkpoint(stage1)
     # Stage 2 freezes the perception (demo config): it is stage1.pt's, tensor for tensor.
     perception = [k for k in ref["model"] if k.startswith(("encoder.", "occ."))]
