@@ -197,3 +197,38 @@ def test_eval_metrics_do_not_depend_on_the_batch_size(data):
                 assert runs[bs]["metrics"][k] == pytest.approx(v, **tol), k
         for k, (lo, hi) in runs[1]["ci95"].items():
             assert runs[bs]["ci95"][k] == pytest.approx([lo, hi], **tol), k
+
+
+def test_eval_cli_json_of_the_real_model_has_every_key_its_intervals_and_the_risk_map(
+    data, tmp_path
+):
+    """``riskmm eval`` of a (briefly trained) RiskMM checkpoint: the JSON keys of DESIGN §7, a
+    95 % interval for each resampled metric that contains its value, the references with
+    route_cv, and risk_lift / risk_entropy for a model with a risk map."""
+    small = ["model.channels=8", "model.pfn_channels=8", "model.map_channels=8"]
+    cfg = load_config("demo", [*small, "train.steps_stage1=1", "train.steps_stage2=1"])
+    run = tmp_path / "run"
+    train(cfg, run, data_dir=data, progress=False)
+    out = tmp_path / "eval.json"
+    args = build_parser().parse_args(
+        ["eval", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--data", str(data)]
+        + ["--out", str(out), "--no-progress", "--batch-size", "3"]
+    )
+    assert run_cli(args) == 0
+    res = json.loads(out.read_text())
+    assert set(res) >= {"metrics", "references", "ci95", "references_ci95", "meta"}
+    assert list(res["metrics"])[: len(METRICS)] == list(METRICS)
+    assert {"risk_lift", "risk_entropy"} <= set(res["metrics"])
+    assert set(res["references"]) == {"constant_velocity", "gt_trajectory", "route_cv"}
+    resampled = [k for k in res["metrics"] if k not in ("bits_per_frame", "latency_ms")]
+    assert set(res["ci95"]) >= set(resampled) - {"cr_gt"}
+    for k, (lo, hi) in res["ci95"].items():
+        v = res["metrics"][k]
+        if v is not None and lo is not None and hi is not None:
+            assert lo - 1e-9 <= v <= hi + 1e-9, (k, lo, v, hi)
+    for name, cis in res["references_ci95"].items():
+        for k, (lo, hi) in cis.items():
+            v = res["references"][name][k]
+            if v is not None and lo is not None:
+                assert lo - 1e-9 <= v <= hi + 1e-9, (name, k)
+    assert res["meta"]["scenes"] >= 1 and res["meta"]["batch_size"] == 3
