@@ -44,7 +44,7 @@ from riskmm.data import (  # noqa: E402
     write_frame,
     write_points,
 )
-from riskmm.data.sample import _keep_freed_memory, _WorkerInit  # noqa: E402
+from riskmm.data.batching import _keep_freed_memory, _WorkerInit  # noqa: E402
 
 
 def _lidar_rings(rng: np.random.Generator, height: float, points: int) -> np.ndarray:

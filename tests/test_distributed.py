@@ -215,3 +215,84 @@ def test_averaged_gradients_keep_their_parameters_layout(tmp_path):
         want = (own[0][name] + own[1][name]) / 2
         torch.testing.assert_close(avg[0][name], want)
         torch.testing.assert_close(avg[1][name], want)
+
+
+def test_validation_is_shared_by_both_processes_and_equals_one_process(data, tmp_path):
+    """Issue 22: with train.eval_every every process evaluates its share of the validate batches
+    (contiguous blocks) and all get the merged result, so no rank waits in a collective while
+    rank 0 validates: the last validation record of a 2-process run equals one process's
+    evaluation of the same final model at the same batch size."""
+    from riskmm.engine import SampleSource, evaluate, load_checkpoint
+    from riskmm.engine.checkpoint import load_weights
+
+    root = tmp_path / "with_validate"
+    root.mkdir()
+    (root / "train").symlink_to(data / "train", target_is_directory=True)
+    (root / "validate").symlink_to(data / "test", target_is_directory=True)
+    run2 = tmp_path / "two"
+    cmd = [*TORCHRUN, SCRIPT, "train", "--data", str(root), "--out", str(run2), "--no-progress"]
+    cmd += ["--set", *STEPS, "train.eval_every=3", "train.batch_size=2"]
+    env = {**ENV, "RISKMM_STANDIN_EXACT": "1"}
+    p = subprocess.run(cmd, env=env, timeout=300, capture_output=True, text=True)
+    assert p.returncode == 0, f"{p.stdout[-2000:]}\n{p.stderr[-4000:]}"
+    lines = (run2 / "log.jsonl").read_text().splitlines()
+    val = [r for r in map(json.loads, filter(str.strip, lines)) if "val_ade" in r]
+    assert val and val[-1]["step"] == 6
+    ck = load_checkpoint(run2 / "checkpoints" / "last.pt")
+    cfg = load_config("demo", [*STEPS, "train.batch_size=2"])
+    old = os.environ.get("RISKMM_STANDIN_EXACT")
+    os.environ["RISKMM_STANDIN_EXACT"] = "1"
+    try:
+        model = standin_factory(cfg)
+    finally:
+        if old is None:
+            os.environ.pop("RISKMM_STANDIN_EXACT")
+    load_weights(model, ck["model"], "last.pt")
+    from riskmm.data import V2XSampleDataset
+
+    src = SampleSource(V2XSampleDataset(root, "validate", cfg.data, progress=False), in_memory=True)
+    one = evaluate(model, src, cfg, n_boot=0, batch_size=2)["metrics"]
+    for k in ("ade", "ap@0.5", "ap@0.7", "cr", "epa", "occupancy_auc"):
+        want = one[k]
+        got = val[-1][f"val_{k}"]
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12), k
+
+
+def test_evaluation_is_split_over_the_processes_and_merged_exactly(tmp_path):
+    """evaluate(dist=...): each of 2 processes builds and evaluates only its contiguous share of
+    the batches, and both get the same metrics as one process evaluating them all."""
+    port = _free_port()
+    env = {**ENV, "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+    out = str(tmp_path / "e")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(HERE / "_shared_eval.py"), out],
+            env={**env, "RANK": str(r), "LOCAL_RANK": str(r), "LOCAL_WORLD_SIZE": "2"},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for r in range(2)
+    ]
+    for p in procs:
+        text, _ = p.communicate(timeout=240)
+        assert p.returncode == 0, text
+    res = [json.loads(Path(f"{out}{r}.json").read_text()) for r in range(2)]
+    assert res[0]["built"] == [[0], [1], [2]] and res[1]["built"] == [[3], [4], [5]]
+    assert res[0]["metrics"] == res[1]["metrics"] and res[0]["scenes"] == 3
+
+    import importlib
+
+    sys.path.insert(0, str(HERE))
+    shared = importlib.import_module("_shared_eval")
+    from riskmm.engine.evaluation import evaluate
+
+    cfg = load_config("demo")
+    torch.manual_seed(0)
+    model = standin_factory(cfg)
+    one = evaluate(model, shared.Toy(cfg, 6), cfg, n_boot=0, batch_size=1)["metrics"]
+    for k, v in res[0]["metrics"].items():
+        if v is None or one[k] is None:
+            assert v is None and one[k] is None, k
+        else:
+            assert v == pytest.approx(one[k], rel=1e-12, abs=1e-12), k

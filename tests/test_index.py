@@ -31,8 +31,9 @@ from riskmm.data import (
     write_frame,
     write_points,
 )
+from riskmm.data.frame_io import _fast_yaml, _YamlLoader, frame_table
 from riskmm.data.index import CACHE_NAME, ENV_VAR, parse_agent, parse_agents
-from riskmm.data.v2xpnp import _fast_yaml, _YamlLoader, find_map, frame_table
+from riskmm.data.v2xpnp import find_map
 
 CFG = SampleConfig(history=2, future=2, map_resolution=3.2, map_max_distance=10.0)
 PAST = time.time() - 1000.0  # file times well before any scan (not "racy")

@@ -772,12 +772,12 @@ def test_config_validation(scene_root):
 
 def test_map_is_loaded_once_per_process(scene_root, monkeypatch):
     """Every sample of a scene, and every dataset over it, shares one load of its map file."""
-    import riskmm.data.sample as sample_mod
+    import riskmm.data.scene_cache as cache_mod
 
-    sample_mod._MAP_CACHE.clear()
+    cache_mod.clear()
     loads = []
-    real = sample_mod.load_vector_map
-    monkeypatch.setattr(sample_mod, "load_vector_map", lambda p: loads.append(p) or real(p))
+    real = cache_mod.load_vector_map
+    monkeypatch.setattr(cache_mod, "load_vector_map", lambda p: loads.append(p) or real(p))
     a = V2XSampleDataset(scene_root, "train", CFG)
     b = V2XSampleDataset(scene_root, "train", replace(CFG, delay_ms=100))
     first = a[0]
@@ -786,5 +786,6 @@ def test_map_is_loaded_once_per_process(scene_root, monkeypatch):
             ds[i]
     assert len(loads) == 1
     other = V2XSampleDataset(scene_root, "train", replace(CFG, map_waypoints=6))[0]  # re-cut
-    assert len(loads) == 2 and other["map_polylines"].shape[1] == 6
+    # other segment settings re-cut the map, from the file loaded once
+    assert len(loads) == 1 and other["map_polylines"].shape[1] == 6
     assert torch.equal(a[0]["map_polylines"], first["map_polylines"])

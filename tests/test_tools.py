@@ -102,3 +102,23 @@ def test_check_wheels_venv_sees_a_calling_venvs_packages(tmp_path):
     assert out.stdout.strip() == "42"
     text = (ROOT / "tools" / "check_wheel.sh").read_text()
     assert "PIP_NO_INDEX=1" in text and "--no-index" in text and "make_check_venv" in text
+
+
+def test_the_loop_and_the_evaluation_read_in_one_screen():
+    """Issue 22: no function of the training loop or the evaluation is longer than 80 lines
+    (the loop and evaluation are split into named steps)."""
+    import ast
+
+    for rel in ("python/riskmm/engine/loop.py", "python/riskmm/engine/evaluation.py"):
+        tree = ast.parse((ROOT / rel).read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                body = node.body
+                # the docstring does not count
+                start = (
+                    body[1].lineno
+                    if len(body) > 1 and isinstance(body[0], ast.Expr)
+                    else (body[0].lineno)
+                )
+                n = node.end_lineno - start + 1
+                assert n <= 80, f"{rel}: {node.name} has {n} lines"

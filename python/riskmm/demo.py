@@ -111,9 +111,11 @@ FULL = DemoSettings(
     eval_samples=None,
     n_boot=1000,
     seeds=(0, 1, 2),
-    # 9 perturbed settings build their samples anew: every 4th test sample keeps the sweep at
-    # about a minute and a half; its clean point is computed on the same samples.
-    sweep_every=4,
+    # 9 perturbed settings build their samples anew: every 6th test sample keeps the sweep at
+    # about a minute; its clean point is computed on the same samples.
+    sweep_every=6,
+    # 12 held-out worlds of 6 s per policy (12 key frames each): about 2 minutes here.
+    closed_loop_horizon_s=6.0,
 )
 QUICK = DemoSettings(
     scenes=4,

@@ -2,14 +2,12 @@
 training-sample builder. This file is a plain list of re-exports (one block per module)."""
 # ruff: noqa: F401
 
+from riskmm.data.batching import collate, make_loader
+from riskmm.data.frame_io import Frame, Object, class_of, read_frame, write_frame
+from riskmm.data.points_io import read_points, write_points
 from riskmm.data.raster import BevGrid, gather_cell_map, occupancy_flow, rasterize_boxes
-from riskmm.data.sample import (
-    SampleConfig,
-    V2XSampleDataset,
-    collate,
-    load_scene_map,
-    make_loader,
-)
+from riskmm.data.sample import SampleConfig, V2XSampleDataset
+from riskmm.data.scene_cache import load_scene_map
 from riskmm.data.synth import SynthConfig, generate_dataset
 from riskmm.data.toy import toy_batch
 from riskmm.data.transforms import invert, relative, transform_points, x_to_world, yaw_of
@@ -18,18 +16,11 @@ from riskmm.data.v2xpnp import (
     COMM_RANGE,
     KEY_FRAME_STEP,
     Agent,
-    Frame,
-    Object,
     Scenario,
     agents_in_range,
-    class_of,
     discover,
     is_key_frame,
     load_frames,
-    read_frame,
-    read_points,
-    write_frame,
-    write_points,
 )
 from riskmm.data.vector_map import (
     Crosswalk,

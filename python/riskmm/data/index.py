@@ -3,7 +3,7 @@ building a :class:`~riskmm.data.V2XSampleDataset` (each torchrun rank, each sett
 evaluation sweep) costs a directory scan and a few file reads instead of parsing the whole split.
 
 What is cached, per scenario: for every frame YAML of every agent that discovery finds (key frames
-and raw 10 Hz frames alike) what :func:`~riskmm.data.v2xpnp.read_frame` returns, as arrays: the
+and raw 10 Hz frames alike) what :func:`~riskmm.data.frame_io.read_frame` returns, as arrays: the
 raw ``lidar_pose`` [6] and ``lidar_to_world`` [4, 4], and the object table (track id, box x y z
 l w h yaw, ``obj_type``); for a file that does not parse, its error message (without the file's
 path, which is put back at use, so a moved data set keeps its cache). Frames are rebuilt from the
@@ -49,8 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
+from riskmm.data.frame_io import Frame, Object, class_of, frame_table, read_frame
 from riskmm.data.transforms import x_to_world
-from riskmm.data.v2xpnp import Frame, Object, Scenario, class_of, frame_table, read_frame
+from riskmm.data.v2xpnp import Scenario
 from riskmm.data.vector_map import DataError
 
 INDEX_VERSION = 1

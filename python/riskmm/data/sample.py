@@ -1,5 +1,6 @@
-"""The training-sample builder: one ``torch.utils.data.Dataset`` over (scenario, ego CAV, key frame)
-and its ``collate`` (DESIGN §2, §5, §6; issues 5 and 8).
+"""The training-sample builder: ``V2XSampleDataset``, one sample per (scenario, ego CAV, key frame).
+
+DESIGN §2, §5, §6; issues 5 and 8. Batching the samples is ``riskmm.data.batching``.
 
 A sample is everything the model needs at one key frame t of one ego CAV, in the ego LiDAR frame at
 t (x forward, y left, z up; metres, radians, seconds). Shapes below are per sample; ``A`` agents,
@@ -72,11 +73,12 @@ pose and range check all use ``s_a``; the ego always uses t.
 
 Building a sample is a short sequence of stages, each returning a small dataclass (see
 ``V2XSampleDataset.__getitem__``): agents (delay, range, noisy poses) → LiDAR → ground truth →
-occupancy / flow → planner → map. Everything is numpy except the LiDAR stage's move, crop and
-concatenation, one Rust call (``riskmm.data._points``).
+occupancy / flow → planner (``riskmm.data.planner_vehicles``) → map. Everything is numpy except
+the LiDAR stage's move, crop and concatenation, one Rust call (``riskmm.data._points``).
 
-Workers: samples are identical for any ``num_workers``, forked or spawned. :func:`make_loader` uses
-persistent workers. Vector maps are cached per process (``load_scene_map``).
+Workers: samples are identical for any ``num_workers``, forked or spawned.
+:func:`~riskmm.data.batching.make_loader` uses persistent workers. Vector maps are cached per
+process (``riskmm.data.scene_cache``).
 
 ``skip_bad``: the frame YAMLs a sample needs from the agents (key frames, delayed frames and their
 history, the ego's speed neighbour) are read when the dataset is built (bad ones raise, or are
@@ -91,36 +93,30 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, get_worker_info
+from torch.utils.data import Dataset
 
-from riskmm.batch import keys as batch_keys
 from riskmm.config import SampleConfig
 from riskmm.data._points import move_and_crop
+from riskmm.data.batching import collate, make_loader
+from riskmm.data.frame_io import Frame, Object, read_frame
 from riskmm.data.index import AgentIndex, cache_enabled, index_scenarios
+from riskmm.data.planner_vehicles import _speed_neighbour, planner_stage
+from riskmm.data.points_io import read_points
 from riskmm.data.raster import (
     MapSegments,
     map_cell_features,
     map_segments,
     occupancy_flow,
 )
-from riskmm.data.route import (
-    ROUTE_POINTS,
-    LaneGraph,
-    command_from_path,
-    one_hot,
-    route_in_frame,
-)
+from riskmm.data.scene_cache import load_scene_map
 from riskmm.data.transforms import (
     boxes_to_frame,
     invert,
-    to_local_xy_yaw,
     x_to_world,
     yaw_of,
 )
@@ -128,22 +124,14 @@ from riskmm.data.v2xpnp import (
     CLASS_NAMES,
     KEY_FRAME_STEP,
     RAW_DT,
-    Frame,
-    Object,
     Scenario,
     discover,
-    read_frame,
-    read_points,
     warn_skipped,
 )
-from riskmm.data.vector_map import DataError, iter_polylines, load_vector_map
+from riskmm.data.vector_map import DataError
 from riskmm.frames import box7_to_5
 
 _EYE4 = np.eye(4)
-
-
-def _planar(t: np.ndarray) -> np.ndarray:
-    return np.array([t[0, 3], t[1, 3], yaw_of(t)])
 
 
 def _noisy_pose(frame: Frame, rng: np.random.Generator, cfg: SampleConfig) -> np.ndarray:
@@ -163,44 +151,6 @@ def _sent_timestamp(frames: Mapping[int, Frame], t: int, delay_steps: int) -> in
     return next((s for s in range(latest, latest - KEY_FRAME_STEP, -1) if s in frames), None)
 
 
-# Raw-step offsets searched for a vehicle's speed at t, in order: the previous key frame, else
-# the next one. Key frames only, never the raw 10 Hz frames between them, so that a sample's
-# inputs are the same whether or not its scene was stored with raw frames (DESIGN §8: one
-# derivation in every split).
-_SPEED_OFFSETS = (-KEY_FRAME_STEP, KEY_FRAME_STEP)
-
-
-def _speed_neighbour(t: int, present: Callable[[int], bool]) -> int | None:
-    """The first offset of ``_SPEED_OFFSETS`` whose timestamp ``t + dt`` is ``present``."""
-    return next((dt for dt in _SPEED_OFFSETS if present(t + dt)), None)
-
-
-# Per process: vector maps turned into segments, keyed by file identity and the segment settings.
-_MAP_CACHE: OrderedDict[tuple, MapSegments] = OrderedDict()
-_MAP_CACHE_SIZE = 64
-
-
-def load_scene_map(path: str | os.PathLike, n_waypoints: int, spacing: float) -> MapSegments:
-    """A scenario's vector map as world-frame segments (``raster.map_segments``), cached per
-    process by (real path, size, mtime, settings): scenarios sharing a map file, datasets of
-    several splits and every sample of a scene load and cut it once (forked workers inherit what
-    the parent loaded). Raises :class:`DataError` for a bad file (not cached)."""
-    p = Path(os.fspath(path)).resolve()
-    try:
-        st = p.stat()
-        key: tuple = (os.fspath(p), st.st_size, st.st_mtime_ns, n_waypoints, float(spacing))
-    except OSError:
-        key = (os.fspath(p), None, None, n_waypoints, float(spacing))
-    if key in _MAP_CACHE:
-        _MAP_CACHE.move_to_end(key)
-        return _MAP_CACHE[key]
-    segs = map_segments(iter_polylines(load_vector_map(path)), n_waypoints, spacing)
-    _MAP_CACHE[key] = segs
-    if len(_MAP_CACHE) > _MAP_CACHE_SIZE:
-        _MAP_CACHE.popitem(last=False)
-    return segs
-
-
 def crop_box(cfg: SampleConfig) -> tuple[np.ndarray, np.ndarray]:
     """``(lo, hi)`` float32 (x, y, z): the voxel grid of ``cfg.pc_range`` / ``voxel_size`` with a
     margin of 0.1 % of a voxel, the box a sample's points are cropped to (module docstring)."""
@@ -210,30 +160,6 @@ def crop_box(cfg: SampleConfig) -> tuple[np.ndarray, np.ndarray]:
     lo = (pc[:3] - 1e-3 * vs).astype(np.float32)
     hi = (pc[:3] + cells * vs + 1e-3 * vs).astype(np.float32)
     return lo, hi
-
-
-_LANE_CACHE: OrderedDict[tuple, LaneGraph] = OrderedDict()
-
-
-def load_lane_graph(path: str | os.PathLike | None) -> LaneGraph:
-    """A scenario's vector map as a :class:`riskmm.data.route.LaneGraph` (the routes of the
-    planner's vehicles), cached per process like :func:`load_scene_map`; None: an empty graph."""
-    if path is None:
-        return LaneGraph(None)
-    p = Path(os.fspath(path)).resolve()
-    try:
-        st = p.stat()
-        key: tuple = (os.fspath(p), st.st_size, st.st_mtime_ns)
-    except OSError:
-        key = (os.fspath(p), None, None)
-    if key in _LANE_CACHE:
-        _LANE_CACHE.move_to_end(key)
-        return _LANE_CACHE[key]
-    graph = LaneGraph(load_vector_map(path))
-    _LANE_CACHE[key] = graph
-    if len(_LANE_CACHE) > _MAP_CACHE_SIZE:
-        _LANE_CACHE.popitem(last=False)
-    return graph
 
 
 class _AgentFrames(Mapping):
@@ -295,7 +221,8 @@ class _Scene:
     frames: dict[int, _AgentFrames]  # (or plain dicts of frames)
     unions: dict[tuple, dict[int, Object]] = field(default_factory=dict)
     # track id -> (key timestamps [K], world x, y, yaw [K, 3]) over every agent's labels, and each
-    # CAV's own LiDAR path under its agent id (``_tracks``; built on first use)
+    # CAV's own LiDAR path under its agent id (``planner_vehicles.scene_tracks``; built on first
+    # use)
     tracks: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
 
 
@@ -481,7 +408,7 @@ class V2XSampleDataset(Dataset):
         lidar = self._lidar(scene, agents, t)
         gt = self._ground_truth(scene, agents, t)
         rasters = self._occupancy_flow(agents, gt)
-        planner = self._planner(scene, agents, gt, t)
+        planner = planner_stage(self, scene, agents, gt, t)
         map_cells = self._map_cells(si, agents)
         meta = {
             "index": index,
@@ -597,121 +524,6 @@ class V2XSampleDataset(Dataset):
         occupancy, flow = occupancy_flow(box7_to_5(boxes), valid, self.cfg.bev_grid())
         return _Rasters(occupancy, flow)
 
-    def _planner(self, scene: _Scene, agents: _Agents, gt: _GroundTruth, t: int) -> _Planner:
-        """Stage 5: the ego and every GT vehicle / truck; pose at t (ego frame), size, speed from
-        the neighbouring key frame (``_speed_neighbour``), future in its own frame at t, route
-        command and route."""
-        cfg, ego = self.cfg, agents.ids[0]
-        ego_frames = scene.frames[ego]
-        now = gt.steps[0]
-        ids = [ego] + [tid for tid in gt.ids if now[tid].category in cfg.planner_classes]
-        objects = dict(zip(gt.times, gt.steps, strict=True))  # GT by timestamp, more on demand
-
-        def world_pose(vi: int, ts: int) -> np.ndarray | None:  # planar (x, y, yaw), world
-            if vi == 0:
-                f = ego_frames.get(ts)
-                return None if f is None else _planar(f.lidar_to_world)
-            if ts not in objects:
-                objects[ts] = self._gt_at(scene, ego, ts, agents.ids)
-            o = objects[ts].get(ids[vi])
-            return None if o is None else np.array([o.x, o.y, o.yaw])
-
-        n_v, n_f = len(ids), cfg.future
-        poses = np.zeros((n_v, n_f + 1, 3))
-        valid = np.zeros((n_v, n_f + 1), bool)
-        speed = np.zeros(n_v)
-        accel = np.zeros(n_v)
-        speed_valid = np.zeros(n_v, bool)
-        for vi in range(n_v):
-            for k, ts in enumerate(gt.times):
-                p = world_pose(vi, ts)
-                if p is not None:
-                    poses[vi, k], valid[vi, k] = p, True
-            dt = _speed_neighbour(t, lambda ts, vi=vi: world_pose(vi, ts) is not None)
-            if dt is not None:
-                p0, pk = poses[vi, 0], world_pose(vi, t + dt)
-                disp = (p0[:2] - pk[:2]) if dt < 0 else (pk[:2] - p0[:2])
-                heading = np.array([math.cos(p0[2]), math.sin(p0[2])])
-                speed[vi] = float(disp @ heading) / (abs(dt) * RAW_DT)
-                p2 = world_pose(vi, t + 2 * dt) if dt < 0 else None
-                if p2 is not None:  # second order: (3 p_t - 4 p_t-1 + p_t-2) / (2 dt)
-                    d2 = 3.0 * p0[:2] - 4.0 * pk[:2] + p2[:2]
-                    speed[vi] = float(d2 @ heading) / (2.0 * abs(dt) * RAW_DT)
-                    dd = p0[:2] - 2.0 * pk[:2] + p2[:2]  # (p_t - 2 p_t-1 + p_t-2) / dt²
-                    accel[vi] = float(dd @ heading) / (abs(dt) * RAW_DT) ** 2
-                speed_valid[vi] = True
-        future = to_local_xy_yaw(poses[:, 1:], poses[:, :1]) * valid[:, 1:, None]
-        size = np.array(
-            [gt.ego_size] + [(now[i].length, now[i].width) for i in ids[1:]], np.float64
-        ).reshape(n_v, 2)
-        # Where each vehicle is going (riskmm.data.route): its command from its whole remaining
-        # recorded path (key frames only), and the lane-graph route that command selects.
-        tracks = self._tracks(scene)
-        lanes = self._lanes(scene)
-        commands = np.ones(n_v, np.int64)
-        routes = np.zeros((n_v, ROUTE_POINTS, 3))
-        on_lane = np.zeros(n_v, bool)
-        for vi in range(n_v):
-            if vi == 0:
-                ts_k = sorted(ts for ts in ego_frames if ts % KEY_FRAME_STEP == 0 and ts >= t)
-                path = np.array([_planar(ego_frames[ts].lidar_to_world) for ts in ts_k])
-            else:
-                ts_all, xyy = tracks[ids[vi]]
-                path = xyy[ts_all >= t]
-            if len(path) == 0:
-                path = poses[vi, :1]
-            commands[vi] = command_from_path(path[:, :2], path[:, 2])
-            route, on_lane[vi] = lanes.route(poses[vi, 0], int(commands[vi]))
-            routes[vi] = route_in_frame(route, poses[vi, 0])
-        return _Planner(
-            ids=ids,
-            pose=to_local_xy_yaw(poses[:, 0], _planar(agents.ego_to_world)),
-            size=size,
-            speed=speed,
-            accel=accel,
-            speed_valid=speed_valid,
-            future=future,
-            future_valid=valid[:, 1:],
-            command=one_hot(commands),
-            route=routes,
-            route_on_lane=on_lane,
-        )
-
-    def _tracks(self, scene: _Scene) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Every labelled track of the scene over its key frames: track id -> (timestamps [K]
-        sorted, world (x, y, yaw) [K, 3]), from the union of every agent's labels (the agent with
-        the lowest id wins a tie). Key frames only, so raw frames change nothing."""
-        if scene.tracks is None:
-            rows: dict[int, dict[int, tuple[float, float, float]]] = {}
-            for aid in sorted(scene.frames):
-                af = scene.frames[aid]
-                for ts in af:
-                    if ts % KEY_FRAME_STEP:
-                        continue
-                    f = af.get(ts)
-                    if f is None:
-                        continue
-                    for tid, o in f.objects.items():
-                        rows.setdefault(tid, {}).setdefault(ts, (o.x, o.y, o.yaw))
-            scene.tracks = {
-                tid: (
-                    np.array(sorted(r), np.int64),
-                    np.array([r[ts] for ts in sorted(r)], np.float64).reshape(-1, 3),
-                )
-                for tid, r in rows.items()
-            }
-        return scene.tracks
-
-    def _lanes(self, scene: _Scene) -> LaneGraph:
-        """The scene's lane graph (routes), cached per process; an unreadable map gives an empty
-        graph under ``skip_bad`` (its warning comes from ``_map``), else raises."""
-        try:
-            return load_lane_graph(scene.scenario.map_path)
-        except DataError:
-            if not self.cfg.skip_bad:
-                raise
-            return LaneGraph(None)
-
     def _map_cells(self, si: int, agents: _Agents) -> _MapCells:
         """Stage 6: the map segments near the ego, in its frame, and the nearest ones per cell."""
         cfg = self.cfg
@@ -791,26 +603,6 @@ class _Rasters:
 
 
 @dataclass
-class _Planner:
-    """Stage 5 (V vehicles, ego first): ``pose [V, 3]`` (ego frame), ``size [V, 2]``, ``speed
-    [V]``, ``accel [V]``, ``speed_valid [V]``, ``future [V, F, 3]`` (own frame at t),
-    ``future_valid [V, F]``, ``command [V, 3]`` one-hot, ``route [V, P, 3]`` (own frame),
-    ``route_on_lane [V]``."""
-
-    ids: list[int]
-    pose: np.ndarray
-    size: np.ndarray
-    speed: np.ndarray
-    accel: np.ndarray
-    speed_valid: np.ndarray
-    future: np.ndarray
-    future_valid: np.ndarray
-    command: np.ndarray
-    route: np.ndarray
-    route_on_lane: np.ndarray
-
-
-@dataclass
 class _MapCells:
     """Stage 6. ``polylines [S, N_w, 8]``, ``mask [S, N_w]``, ``cell_index [H_m, W_m, N_m]``."""
 
@@ -884,164 +676,11 @@ def _as_tensors(meta, agents, lidar, gt, rasters, planner, map_cells) -> dict:
     }
 
 
-# ---------------------------------------------------------------------------------------------
-# Collate
-
-# The key groups collate batches, from the one schema (riskmm.batch.SCHEMA).
-META_KEYS = batch_keys("list")
-AGENT_KEYS = batch_keys("pad:agent")
-GT_KEYS = batch_keys("pad:gt")
-VEH_KEYS = batch_keys("pad:veh")
-RASTER_KEYS = ("occupancy", "flow")
-
-
-# The batch is assembled with numpy on views of the tensors: single-threaded and cheap, where
-# torch's intra-op threads made collate several times slower on a busy machine.
-
-
-def _empty(shape: Sequence[int], like: torch.Tensor) -> torch.Tensor:
-    """An uninitialised tensor of ``like``'s dtype; inside a DataLoader worker it is allocated in
-    shared memory, so sending the batch to the main process does not copy it once more (what
-    torch's default_collate does)."""
-    if get_worker_info() is None:
-        return like.new_empty(shape)
-    storage = like._typed_storage()._new_shared(math.prod(shape), device=like.device)
-    return like.new(storage).view(tuple(shape))
-
-
-def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:
-    out = _empty((sum(t.shape[0] for t in tensors), *tensors[0].shape[1:]), tensors[0])
-    np.concatenate([t.numpy() for t in tensors], out=out.numpy())
-    return out
-
-
-def _stack(tensors: list[torch.Tensor]) -> torch.Tensor:
-    out = _empty((len(tensors), *tensors[0].shape), tensors[0])
-    np.stack([t.numpy() for t in tensors], out=out.numpy())
-    return out
-
-
-def _pad(tensors: list[torch.Tensor], fill: torch.Tensor | None = None):
-    """``[B, n_max, ...]`` (zeros, or ``fill`` in padded rows) and the mask ``[B, n_max]``."""
-    n = max(t.shape[0] for t in tensors)
-    first = tensors[0]
-    out = _empty((len(tensors), n, *first.shape[1:]), first)
-    o = out.numpy()
-    if fill is None:
-        o[...] = 0
-    else:
-        o[...] = fill.to(first.dtype).numpy()
-    mask = torch.zeros((len(tensors), n), dtype=torch.bool)
-    for i, t in enumerate(tensors):
-        o[i, : t.shape[0]] = t.numpy()
-        mask[i, : t.shape[0]] = True
-    return out, mask
-
-
-def collate(samples: list[dict]) -> dict:
-    """Batches B samples. One convention per kind of axis:
-
-    * agents ``[A_b, ...]`` → padded ``[B, A, ...]`` (A = the largest A_b) with ``agent_mask
-      [B, A]`` bool; the ego is at index 0 of every row. Padded rows are zeros, except
-      ``agent_to_ego`` (the identity), so any batched transform stays valid.
-    * GT objects ``[G_b, ...]`` → padded ``[B, G, ...]`` with ``gt_mask [B, G]`` (zeros).
-    * planner vehicles ``[V_b, ...]`` → padded ``[B, V, ...]`` with ``veh_mask [B, V]`` (zeros;
-      the ego at index 0).
-    * points ``[N_b, 4]`` → concatenated ``points [ΣN, 4]``; ``point_cloud [ΣN]`` becomes the
-      batch cloud index ``(b·A + a)·T_h + k`` with the padded A, so the batch has ``B·A·T_h``
-      clouds (those of padded agents empty), cloud c belongs to sample ``c // (A·T_h)``, agent
-      ``(c // T_h) % A``, history frame ``c % T_h``, and ``point_cloud`` stays non-decreasing.
-    * dense rasters ``occupancy [B, F+1, H, W]``, ``flow [B, F, H, W, 2]`` → stacked.
-    * map segments ``[S_b, ...]`` → concatenated ``map_polylines [ΣS, N_w, 8]``,
-      ``map_polyline_mask [ΣS, N_w]``; ``map_cell_index [B, H_m, W_m, N_m]`` stacked with each
-      sample's indices offset into the concatenation (``-1`` stays -1).
-    * meta (``index``, ``scenario``, ``split``, ``ego_id``, ``timestamp``) → lists.
-    """
-    if not samples:
-        raise ValueError("samples: empty batch")
-    out: dict = {k: [s[k] for s in samples] for k in META_KEYS}
-    for keys, mask_name in (
-        (AGENT_KEYS, "agent_mask"),
-        (GT_KEYS, "gt_mask"),
-        (VEH_KEYS, "veh_mask"),
-    ):
-        for k in keys:
-            fill = torch.eye(4) if k == "agent_to_ego" else None
-            out[k], mask = _pad([s[k] for s in samples], fill)
-        out[mask_name] = mask
-    n_a, th = out["agent_hist_valid"].shape[1:]
-    out["points"] = _cat([s["points"] for s in samples])
-    out["point_cloud"] = _cat([s["point_cloud"] for s in samples])
-    start, cloud = 0, out["point_cloud"].numpy()
-    for b, s in enumerate(samples):
-        n = len(s["point_cloud"])
-        cloud[start : start + n] += b * n_a * th
-        start += n
-    for k in RASTER_KEYS:
-        out[k] = _stack([s[k] for s in samples])
-    out["map_polylines"] = _cat([s["map_polylines"] for s in samples])
-    out["map_polyline_mask"] = _cat([s["map_polyline_mask"] for s in samples])
-    out["map_cell_index"] = cells = _stack([s["map_cell_index"] for s in samples])
-    offset, c = 0, cells.numpy()
-    for b, s in enumerate(samples):
-        c[b][c[b] >= 0] += offset
-        offset += s["map_polylines"].shape[0]
-    return out
-
-
-def _keep_freed_memory() -> None:
-    """glibc only: keep freed blocks of up to 32 MB in the heap instead of handing them back to
-    the OS. A sample allocates and frees some 30 MB of clouds and rasters; by default each of those
-    blocks is mmap'ed afresh and every page faulted in again, which costs about as much as the
-    numpy work on a small VM. A no-op elsewhere."""
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
-        libc.mallopt(-1, 256 << 20)  # M_TRIM_THRESHOLD
-    except (OSError, AttributeError):
-        pass
-
-
-class _WorkerInit:
-    """A DataLoader worker's start: :func:`_keep_freed_memory`, then the caller's own init."""
-
-    def __init__(self, then: Callable[[int], None] | None):
-        self.then = then
-
-    def __call__(self, worker_id: int) -> None:
-        _keep_freed_memory()
-        if self.then is not None:
-            self.then(worker_id)
-
-
-def make_loader(
-    dataset: V2XSampleDataset,
-    batch_size: int = 1,
-    *,
-    shuffle: bool = False,
-    num_workers: int = 0,
-    seed: int = 0,
-    **kwargs,
-) -> DataLoader:
-    """A DataLoader with :func:`collate` and persistent workers (forked by default). Shuffling
-    draws from a generator seeded with ``seed``. In each worker, freed memory is kept for reuse
-    (``_keep_freed_memory``; glibc), then ``worker_init_fn`` runs if given. Other arguments go to
-    DataLoader."""
-    if num_workers > 0:
-        kwargs.setdefault("persistent_workers", True)
-        kwargs["worker_init_fn"] = _WorkerInit(kwargs.get("worker_init_fn"))
-    gen = torch.Generator().manual_seed(seed) if shuffle else None
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=shuffle,
-        num_workers=num_workers,
-        collate_fn=collate,
-        generator=gen,
-        **kwargs,
-    )
-
-
-__all__ = ["SampleConfig", "V2XSampleDataset", "collate", "load_scene_map", "make_loader"]
+__all__ = [
+    "SampleConfig",
+    "V2XSampleDataset",
+    "collate",
+    "crop_box",
+    "load_scene_map",
+    "make_loader",
+]

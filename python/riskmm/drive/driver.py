@@ -42,9 +42,10 @@ import numpy as np
 import torch
 
 from riskmm.data._points import move_and_crop
+from riskmm.data.batching import collate
 from riskmm.data.raster import map_cell_features, map_segments
 from riskmm.data.route import COMMANDS, LaneGraph, one_hot, route_in_frame
-from riskmm.data.sample import collate, crop_box
+from riskmm.data.sample import crop_box
 from riskmm.data.transforms import invert, x_to_world, yaw_of
 from riskmm.data.vector_map import VectorMap, iter_polylines
 from riskmm.frames import KEY_DT
@@ -378,8 +379,10 @@ def frame_from_recording(root, split: str, scenario: str, ego: int, ts: int) -> 
     ego's recorded path (``riskmm.data.route``, as the samples carry it)."""
     from pathlib import Path
 
+    from riskmm.data.frame_io import read_frame
+    from riskmm.data.points_io import read_points
     from riskmm.data.route import command_from_path
-    from riskmm.data.v2xpnp import discover, read_frame, read_points
+    from riskmm.data.v2xpnp import discover
     from riskmm.data.vector_map import load_vector_map
 
     scen = next((s for s in discover(root, split) if s.name == scenario), None)

@@ -295,9 +295,10 @@ def evaluate(
     (DESIGN §4).
 
     ``dist``: a :class:`riskmm.engine.distributed.Dist` of a torchrun job: every process
-    evaluates its share of the batches (batch i on process i mod world) and every process gets
-    the whole split's result (the processes' accumulators gathered and merged), so validation
-    during training keeps every rank busy instead of waiting in a collective."""
+    evaluates its share of the batches (a contiguous block, in rank order) and every process gets
+    the whole split's result (the processes' accumulators gathered and merged in rank order, so
+    the frames keep their order), so validation during training keeps every rank busy instead of
+    waiting in a collective."""
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size: must be an int >= 1, got {batch_size!r}")
     device = torch.device(device)
@@ -336,7 +337,11 @@ def _accumulate(
     accs = _Accumulators(cfg, ("model", "cv", "route_cv", *(f"map:{n}" for n in ref_maps)))
     accs.ref_maps = ref_maps
     rank, world = (dist.rank, dist.world) if dist is not None and dist.active else (0, 1)
-    starts = list(range(0, len(source), batch_size))[rank::world]
+    # contiguous shares, merged in rank order: the frames keep the single-process order (AP
+    # breaks score ties by frame order)
+    every = list(range(0, len(source), batch_size))
+    share = -(-len(every) // world)
+    starts = every[rank * share : (rank + 1) * share]
     for start in tqdm(starts, desc=desc, unit="batch", disable=not progress):
         idx = list(range(start, min(start + batch_size, len(source))))
         batch = to_device(source.batch(idx), device)

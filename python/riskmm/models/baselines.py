@@ -25,6 +25,8 @@ Frames as :mod:`riskmm.models.planner`: plans are ``[ΣV, 6, 3]`` in each vehicl
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import nn
 
@@ -183,7 +185,9 @@ class ModularPlanner(nn.Module):
     def __init__(self, cfg, steps: int = 7):
         super().__init__()
         self.steps = steps  # MPC steps T = data.future + 1
-        self.planner = MPCPlanner(cfg)
+        # its hand-crafted cost lives in each vehicle's own frame (model.plan_frame is the
+        # learned planner's)
+        self.planner = MPCPlanner(dataclasses.replace(cfg, plan_frame="ego"))
 
     def _agents(self, detections, veh_pose, veh_mask):
         """Other agents' predicted positions in each vehicle's own frame: [N, K, 6, 2], valid."""

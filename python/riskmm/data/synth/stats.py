@@ -10,7 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from riskmm.data.v2xpnp import COMM_RANGE, read_frame, read_points
+from riskmm.data.frame_io import read_frame
+from riskmm.data.points_io import read_points
+from riskmm.data.v2xpnp import COMM_RANGE
 
 
 def _points_in_boxes(points_world: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:
