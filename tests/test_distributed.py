@@ -190,22 +190,8 @@ def test_averaged_gradients_keep_their_parameters_layout(tmp_path):
     """Issue 22: the backbone's channels_last weights must get channels_last gradients back from
     the all-reduce (the fused AdamW needs equal strides), and the values must be the mean of the
     two ranks' gradients."""
-    port = _free_port()
-    env = {**ENV, "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
     out = str(tmp_path / "g")
-    procs = [
-        subprocess.Popen(
-            [sys.executable, str(HERE / "_grad_layout.py"), out],
-            env={**env, "RANK": str(r), "LOCAL_RANK": str(r), "LOCAL_WORLD_SIZE": "2"},
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for r in range(2)
-    ]
-    for p in procs:
-        text, _ = p.communicate(timeout=240)
-        assert p.returncode == 0, text
+    _two_ranks("_grad_layout.py", out)
     res = [json.loads(Path(f"{out}{r}.json").read_text()) for r in range(2)]
     assert res[0]["channels_last"], "the premise: the backbone has channels_last weights"
     assert res[0]["bad"] == [] and res[1]["bad"] == [], res[0]["bad"] or res[1]["bad"]
@@ -261,22 +247,8 @@ def test_validation_is_shared_by_both_processes_and_equals_one_process(data, tmp
 def test_evaluation_is_split_over_the_processes_and_merged_exactly(tmp_path):
     """evaluate(dist=...): each of 2 processes builds and evaluates only its contiguous share of
     the batches, and both get the same metrics as one process evaluating them all."""
-    port = _free_port()
-    env = {**ENV, "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
     out = str(tmp_path / "e")
-    procs = [
-        subprocess.Popen(
-            [sys.executable, str(HERE / "_shared_eval.py"), out],
-            env={**env, "RANK": str(r), "LOCAL_RANK": str(r), "LOCAL_WORLD_SIZE": "2"},
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for r in range(2)
-    ]
-    for p in procs:
-        text, _ = p.communicate(timeout=240)
-        assert p.returncode == 0, text
+    _two_ranks("_shared_eval.py", out)
     res = [json.loads(Path(f"{out}{r}.json").read_text()) for r in range(2)]
     assert res[0]["built"] == [[0], [1], [2]] and res[1]["built"] == [[3], [4], [5]]
     assert res[0]["metrics"] == res[1]["metrics"] and res[0]["scenes"] == 3
@@ -296,3 +268,22 @@ def test_evaluation_is_split_over_the_processes_and_merged_exactly(tmp_path):
             assert v is None and one[k] is None, k
         else:
             assert v == pytest.approx(one[k], rel=1e-12, abs=1e-12), k
+
+
+def _two_ranks(script: str, out: str) -> None:
+    """Runs tests/<script> OUT as 2 gloo ranks on this host (no agent) and waits for both."""
+    port = _free_port()
+    env = {**ENV, "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(HERE / script), out],
+            env={**env, "RANK": str(r), "LOCAL_RANK": str(r), "LOCAL_WORLD_SIZE": "2"},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for r in range(2)
+    ]
+    for p in procs:
+        text, _ = p.communicate(timeout=240)
+        assert p.returncode == 0, text

@@ -144,7 +144,8 @@ def test_untrained_planner_is_close_to_constant_velocity():
     torch.manual_seed(0)
     rm, cm, pl = RiskMap(32, 4, grid), CostMap(32), MPCPlanner(cfg.model)
     f_r, _, _ = rm(torch.randn(2, 32, *grid.shape), batch["veh_pose"][..., :2], m)
-    out = pl(cm(f_r), batch["veh_speed"][m], batch["veh_size"][m])
+    # (the demo plans along each vehicle's route: the toy routes are the line ahead)
+    out = pl(cm(f_r), batch["veh_speed"][m], batch["veh_size"][m], batch["veh_route"][m])
     assert out["plan"].shape == (int(m.sum()), 6, 3)
     assert out["X"].shape == (int(m.sum()), 7, 4) and out["U"].shape == (int(m.sum()), 7, 2)
     assert bool((out["status"] == 0).all())
@@ -309,14 +310,14 @@ def test_short_stage2_run_beats_constant_velocity():
     ade_cv = ade(constant_velocity_plan(speed)[..., :2], gt)
     for _ in range(80):
         f_r, _, _ = rm(feat, batch["veh_pose"][..., :2], m)
-        out = pl(cm(f_r), speed, size)
+        out = pl(cm(f_r), speed, size, batch["veh_route"][m])
         loss = planning_loss(out["plan"], batch, cfg.model)["plan"]
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad():
         f_r, _, _ = rm(feat, batch["veh_pose"][..., :2], m)
-        plan = pl(cm(f_r), speed, size)["plan"]
+        plan = pl(cm(f_r), speed, size, batch["veh_route"][m])["plan"]
     ade_plan = ade(plan[..., :2], gt)
     print(f"stage-2 run: ADE {ade_plan:.3f} m vs constant velocity {ade_cv:.3f} m")
     assert ade_cv > 0.8  # the scene is far from constant velocity
@@ -543,7 +544,8 @@ class _TinyModel(nn.Module):
         feat = torch.ones(m.shape[0], 8, *self.risk_map.grid.shape)
         f_r, w_r, _ = self.risk_map(feat, batch["veh_pose"][..., :2], m)
         cost = self.cost_map(f_r)
-        out = self.planner(cost, batch["veh_speed"][m], batch["veh_size"][m])
+        route = batch["veh_route"][m] if "veh_route" in batch else None
+        out = self.planner(cost, batch["veh_speed"][m], batch["veh_size"][m], route)
         return {"plan": out["plan"], "risk_map": w_r, "cost": cost}
 
 

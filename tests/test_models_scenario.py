@@ -501,7 +501,7 @@ def test_stage_one_overfits_two_generator_samples(tmp_path_factory):
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=0.01)
 
     def det_loss(losses):
-        return float(losses["det_cls"] + losses["det_box"])
+        return float((losses["det_cls"] + losses["det_box"]).detach())
 
     first = None
     for _ in range(60):

@@ -196,7 +196,7 @@ def test_log_and_checkpoint_contents(uninterrupted):
     assert {"step", "stage", "lr", "loss", "loss_det", "loss_occ_bce"} <= set(log[0])
     assert "loss_plan" in log[-1] and "mpc_failures" in log[-1]
     assert log[0]["lr"] == pytest.approx(2e-3) and log[6]["lr"] == pytest.approx(1e-4)
-    assert log[7]["lr"] == pytest.approx(2e-3)  # stage 2 restarts the cosine
+    assert log[7]["lr"] == pytest.approx(4e-3)  # stage 2 restarts the cosine (lr_stage2)
     ck = uninterrupted / "checkpoints"
     assert {p.name for p in ck.iterdir()} == {"last.pt", "stage1.pt", "stage2.pt"}
     s1 = load_checkpoint(ck / "stage1.pt")
@@ -220,6 +220,8 @@ def test_diverging_run_exits_3_with_one_line_and_keeps_a_loadable_last_checkpoin
             *STEPS,
             "--set",
             "train.lr=1e30",
+            "--set",
+            "train.lr_stage2=null",
             "--set",
             "train.grad_clip=null",
         ]
@@ -586,6 +588,8 @@ def test_real_model_divergence_in_stage_2_exits_3(data, tmp_path, capsys):
             "train.batch_size=1",
             "--set",
             "train.lr=1e30",
+            "--set",
+            "train.lr_stage2=null",
             "--set",
             "train.grad_clip=null",
             # the whole pipeline diverges (the demo config freezes a perception stage 1 trained)
