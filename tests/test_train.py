@@ -604,3 +604,27 @@ def test_real_model_divergence_in_stage_2_exits_3(data, tmp_path, capsys):
 
     model, _, ck = model_from_checkpoint(run / "checkpoints" / "last.pt")
     assert ck["step"] < 3
+
+
+def test_the_feature_cache_filled_in_batches_equals_one_sample_per_forward(data):
+    from riskmm.engine import load_split
+    from riskmm.engine.loop import FeatureCache
+    from riskmm.models import build_model
+
+    small = ["model.channels=8", "model.pfn_channels=8", "model.map_channels=8"]
+    cfg = load_config("demo", [*small, "train.in_memory=true", "train.num_workers=0"])
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    model.freeze_perception(True)
+    src = load_split(data, "train", cfg)
+    one, three = FeatureCache(), FeatureCache(batch_size=3)
+    one.fill(model, src, torch.device("cpu"))
+    three.fill(model, src, torch.device("cpu"))
+    assert set(one.store) == set(three.store) and len(one.store) == len(src)
+    batch = src.batch([0, len(src) - 1])
+    a, b = one.features(model, batch), three.features(model, batch)
+    assert set(a) == {"features", "occupancy_feature"}  # the demo's perception holds F_p'
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="batch_size"):
+        FeatureCache(batch_size=0)

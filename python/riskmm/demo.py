@@ -103,19 +103,20 @@ FULL = DemoSettings(
         "train.checkpoint_every=300",
     ),
     sweep={
-        "pos_noise_std": (0.2, 0.6, 1.0),
-        "heading_noise_std": (0.2, 0.6, 1.0),
-        "delay_ms": (100.0, 300.0, 500.0),
+        "pos_noise_std": (0.4, 1.0),
+        "heading_noise_std": (0.4, 1.0),
+        "delay_ms": (200.0, 500.0),
     },
     viz_samples=2,
     eval_samples=None,
     n_boot=1000,
     seeds=(0, 1, 2),
-    # 9 perturbed settings build their samples anew: every 6th test sample keeps the sweep at
-    # about a minute; its clean point is computed on the same samples.
-    sweep_every=6,
-    # 12 held-out worlds of 6 s per policy (12 key frames each): about 2 minutes here.
-    closed_loop_horizon_s=6.0,
+    # 6 perturbed settings build their samples anew: every 10th test sample keeps the sweep
+    # under a minute; its clean point is computed on the same samples.
+    sweep_every=10,
+    # 12 held-out worlds of 4 s per policy (8 key frames each): under two minutes here.
+    closed_loop_horizon_s=4.0,
+    latency_samples=9,
 )
 QUICK = DemoSettings(
     scenes=4,
@@ -185,7 +186,8 @@ def ensure_data(
         cav_lidar=replace(cfg.cav_lidar, beams=s.beams, azimuths=s.azimuths),
         infra_lidar=replace(cfg.infra_lidar, beams=s.beams, azimuths=s.azimuths),
     )
-    generate_dataset(root, s.scenes, seed, config=cfg, progress=progress)
+    workers = max(1, min(2, os.cpu_count() or 1))  # the files do not depend on it
+    generate_dataset(root, s.scenes, seed, config=cfg, progress=progress, workers=workers)
     marker.write_text(json.dumps(opts))
     return True
 
@@ -342,6 +344,8 @@ def _train_planner(st: _Study, row: str, seed: int) -> None:
     if run.exists():
         shutil.rmtree(run)
     st.say(f"stage 2 of {row}, seed {seed} ({cfg.train.steps_stage2} steps)")
+    # F_p / F_p' of the train split, one sample per forward (exact, and on 2 CPU cores faster
+    # per sample than batches of 8: 0.11 against 0.16-0.18 s for the demo's perception)
     cache = st.caches.setdefault(perception, FeatureCache())
     res = train(
         cfg,
@@ -368,7 +372,9 @@ def _evaluate_row(st: _Study, row: str, seed: int) -> None:
     first = seed == st.s.seeds[0]
     # intervals of AP / occupancy (the perception's, the same for every seed): first seed only
     n_boot = st.s.n_boot if first and row in ("riskmm", "ego_only") else 0
-    kw = dict(device=st.dist.device, batch_size=8, perception=shared)
+    # batches of 1: the shared perception is computed once per sample, faster per sample on 2
+    # CPU cores than batches of 8, and every row reads the same per-sample outputs
+    kw = dict(device=st.dist.device, batch_size=1, perception=shared)
     ref_maps = {}
     if row == "riskmm":
         cache = st.caches.get(perception)
@@ -386,7 +392,10 @@ def _evaluate_row(st: _Study, row: str, seed: int) -> None:
     )
     st.results.setdefault(row, {})[seed] = r
     if row == "riskmm":
-        for name, override in (("mean_map", st.mean_maps[seed]), ("uniform", "uniform")):
+        ablations = [("mean_map", st.mean_maps[seed])]
+        if first:  # the uniform map, reported beside it: the first seed only (no claim reads it)
+            ablations.append(("uniform", "uniform"))
+        for name, override in ablations:
             a = evaluate(model, st.test_src, cfg, n_boot=0, risk_override=override, **kw)
             st.ablations.setdefault(name, {})[seed] = a
 
@@ -488,7 +497,7 @@ def _assemble(st: _Study, base: Config, latency: dict) -> dict:
     for name, key in (("mean_map", "riskmm_mean_map"), ("uniform", "riskmm_uniform_map")):
         res = st.ablations[name]
         m = {k: res[first]["metrics"].get(k) for k in PLANNER_KEYS}
-        add_row(key, tables(res), m)
+        add_row(key, [res[s]["ratio_tables"]["metrics"] for s in seeds if s in res], m)
         ablation_rows[key] = rows.pop(key)
     ablation = {
         "mean_map": {
@@ -496,10 +505,11 @@ def _assemble(st: _Study, base: Config, latency: dict) -> dict:
             "ade_learned_map": rows["riskmm"]["ade"],
             "ci95": ci.pop("riskmm_mean_map")["ade"],
         },
-        "uniform_risk_map": {
+        "uniform_risk_map": {  # the first seed only (beside riskmm's own first seed)
             **{k: ablation_rows["riskmm_uniform_map"].get(k) for k in ("ade", "cr", "risk_lift")},
-            "ade_learned_map": rows["riskmm"]["ade"],
+            "ade_learned_map": st.results["riskmm"][first]["metrics"]["ade"],
             "ci95": ci.pop("riskmm_uniform_map")["ade"],
+            "seeds": [first],
         },
     }
     reference_maps = {}
@@ -586,7 +596,7 @@ def _sweep(st: _Study, base: Config) -> dict:
         grid=st.s.sweep,
         device=st.dist.device,
         only={"ego_only": ("delay_ms",)},
-        batch_size=8,
+        batch_size=1,
     )
     sw["samples"] = len(keep)
     return sw

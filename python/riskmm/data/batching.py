@@ -87,6 +87,10 @@ def collate(samples: list[dict]) -> dict:
       ``map_polyline_mask [ΣS, N_w]``; ``map_cell_index [B, H_m, W_m, N_m]`` stacked with each
       sample's indices offset into the concatenation (``-1`` stays -1).
     * meta (``index``, ``scenario``, ``split``, ``ego_id``, ``timestamp``) → lists.
+
+    Samples without the LiDAR (``points`` / ``point_cloud``), the rasters or the map keys give a
+    batch without them (the training loop leaves them out when a frozen perception's features
+    are cached: ``SampleSource.batch(drop=...)``).
     """
     if not samples:
         raise ValueError("samples: empty batch")
@@ -101,22 +105,26 @@ def collate(samples: list[dict]) -> dict:
             out[k], mask = _pad([s[k] for s in samples], fill)
         out[mask_name] = mask
     n_a, th = out["agent_hist_valid"].shape[1:]
-    out["points"] = _cat([s["points"] for s in samples])
-    out["point_cloud"] = _cat([s["point_cloud"] for s in samples])
-    start, cloud = 0, out["point_cloud"].numpy()
-    for b, s in enumerate(samples):
-        n = len(s["point_cloud"])
-        cloud[start : start + n] += b * n_a * th
-        start += n
+    first = samples[0]
+    if "points" in first:  # (the LiDAR, the rasters, the map: each may be left out together)
+        out["points"] = _cat([s["points"] for s in samples])
+        out["point_cloud"] = _cat([s["point_cloud"] for s in samples])
+        start, cloud = 0, out["point_cloud"].numpy()
+        for b, s in enumerate(samples):
+            n = len(s["point_cloud"])
+            cloud[start : start + n] += b * n_a * th
+            start += n
     for k in RASTER_KEYS:
-        out[k] = _stack([s[k] for s in samples])
-    out["map_polylines"] = _cat([s["map_polylines"] for s in samples])
-    out["map_polyline_mask"] = _cat([s["map_polyline_mask"] for s in samples])
-    out["map_cell_index"] = cells = _stack([s["map_cell_index"] for s in samples])
-    offset, c = 0, cells.numpy()
-    for b, s in enumerate(samples):
-        c[b][c[b] >= 0] += offset
-        offset += s["map_polylines"].shape[0]
+        if k in first:
+            out[k] = _stack([s[k] for s in samples])
+    if "map_polylines" in first:
+        out["map_polylines"] = _cat([s["map_polylines"] for s in samples])
+        out["map_polyline_mask"] = _cat([s["map_polyline_mask"] for s in samples])
+        out["map_cell_index"] = cells = _stack([s["map_cell_index"] for s in samples])
+        offset, c = 0, cells.numpy()
+        for b, s in enumerate(samples):
+            c[b][c[b] >= 0] += offset
+            offset += s["map_polylines"].shape[0]
     return out
 
 

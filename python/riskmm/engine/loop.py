@@ -189,19 +189,32 @@ class TrainResult:
     run_dir: Path
 
 
+#: Sample keys a stage-2 step on cached features never reads (the perception's inputs), left out
+#: of its batches; with the occupancy heads in the frozen perception (``model.occupancy_stage =
+#: 1``) also their targets (``CACHED_DROP_OCCUPANCY``).
+CACHED_DROP = ("points", "point_cloud", "map_polylines", "map_polyline_mask", "map_cell_index")
+CACHED_DROP_OCCUPANCY = ("occupancy", "flow")
+
+
 class FeatureCache:
     """F_p of each training sample under a frozen perception, computed once (``train.
-    feature_cache``), one sample per forward in the source's order (:meth:`fill`): a sample's
-    F_p then never depends on the batch it came in or on where a resumed run restarts, and
-    frozen modules run in eval mode, so it is exact. Keyed by the sample's dataset ``index``;
+    feature_cache``), ``batch_size`` samples per forward in the source's order (:meth:`fill`;
+    1 by default, so a sample's F_p never depends on the batch it came in or on where a resumed
+    run restarts; frozen modules run in eval mode, so it is exact; more is faster and equal up to
+    the rounding of batched convolutions). Keyed by the sample's dataset ``index``;
     refuses a model whose perception differs from the one that filled it."""
 
-    def __init__(self):
+    def __init__(self, batch_size: int = 1):
         self.store: dict = {}
         self.fingerprint: tuple | None = None
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size: must be an int >= 1, got {batch_size!r}")
+        self.batch_size = batch_size  # samples per forward of :meth:`fill`
 
     def fill(self, model: nn.Module, source, device, progress: bool = False) -> None:
-        """Computes F_p of every sample of ``source`` not cached yet (batches of one)."""
+        """Computes F_p of every sample of ``source`` not cached yet, ``batch_size`` samples per
+        forward in the source's order (1, the default: a sample's F_p never depends on its
+        neighbours; more: faster, equal up to the rounding of batched convolutions)."""
         fp = perception_fingerprint(model)
         if self.fingerprint is None:
             self.fingerprint = fp
@@ -212,24 +225,32 @@ class FeatureCache:
             )
         from tqdm import tqdm
 
+        n, bs = len(source), self.batch_size
         with torch.no_grad():
-            for i in tqdm(range(len(source)), desc="F_p cache", disable=not progress):
-                b = to_device(source.batch([i]), device)
-                k = b["index"][0]
-                if k not in self.store:
-                    self.store[k] = self._entry(model, b)
+            for start in tqdm(range(0, n, bs), desc="F_p cache", disable=not progress):
+                b = to_device(source.batch(list(range(start, min(start + bs, n)))), device)
+                if all(k in self.store for k in b["index"]):
+                    continue
+                entry = self._entry(model, b)
+                for j, k in enumerate(b["index"]):
+                    if k not in self.store:
+                        self.store[k] = (
+                            {name: t[j].clone() for name, t in entry.items()}
+                            if isinstance(entry, dict)
+                            else entry[j].clone()
+                        )
 
     @staticmethod
     def _entry(model: nn.Module, batch: dict):
-        """One sample's cached tensors: F_p, and F_p' when the perception includes the
-        occupancy head (``model.occupancy_stage = 1``)."""
+        """A batch's tensors to cache (``[B, ...]``): F_p, and F_p' when the perception includes
+        the occupancy head (``model.occupancy_stage = 1``)."""
         if getattr(getattr(model, "config", None), "occupancy_stage", 2) == 1:
             p = model.perception(batch)
             return {
-                "features": p["features"][0].detach(),
-                "occupancy_feature": p["occupancy_feature"][0].detach(),
+                "features": p["features"].detach(),
+                "occupancy_feature": p["occupancy_feature"].detach(),
             }
-        return model.scene_feature(batch)["features"][0].detach()
+        return model.scene_feature(batch)["features"].detach()
 
     def features(self, model: nn.Module, batch: dict) -> torch.Tensor | dict:
         """The batch's cached F_p ``[B, C, H, W]`` (or a dict of F_p and F_p', as stored)."""
@@ -807,9 +828,21 @@ class _Run:
         if st.cursor >= len(self.batches):
             st.epoch, st.cursor = st.epoch + 1, 0
             self.batches = self._epoch(st.epoch)
-            self.batch_iter = self.data.batches(self.batches)
+            self.batch_iter = self._iter(self.batches)
         st.cursor += 1
         return to_device(next(self.batch_iter), self.dist.device)
+
+    def _iter(self, lists):
+        """The batches of ``lists``; while a frozen perception's features are cached, without
+        the keys the step then never reads (``CACHED_DROP``: LiDAR, map; and the occupancy
+        targets when those heads are frozen too)."""
+        st = self.state
+        if exists(st.cache) and hasattr(self.data, "samples"):
+            drop = CACHED_DROP
+            if getattr(getattr(st.model, "config", None), "occupancy_stage", 2) == 1:
+                drop = drop + CACHED_DROP_OCCUPANCY
+            return self.data.batches(lists, drop=drop)
+        return self.data.batches(lists)
 
     def set_frozen(self, stage: int) -> None:
         """Freezes the perception in stage 2 with ``train.freeze_perception`` (and fills the
@@ -826,6 +859,8 @@ class _Run:
             fc = self.feature_cache
             st.cache = fc if exists(fc) else FeatureCache()
             st.cache.fill(st.model, self.data, self.dist.device, self.progress and self.dist.main)
+            # the rest of this epoch's batches without what the cached step never reads
+            self.batch_iter = self._iter(self.batches[st.cursor :])
 
     def step(self, stop: dict) -> None:
         """One optimiser step: learning rate, batch, :func:`train_step`, log, then validation

@@ -64,15 +64,24 @@ class SampleSource:
     def __len__(self) -> int:
         return len(self.samples) if exists(self.samples) else len(self.dataset)
 
-    def batch(self, indices: Sequence[int]) -> dict:
-        if exists(self.samples):
-            return self.collate([self.samples[i] for i in indices])
-        return self.collate([self.dataset[i] for i in indices])
+    def batch(self, indices: Sequence[int], drop: Sequence[str] = ()) -> dict:
+        """The collated batch of ``indices``; ``drop``: sample keys left out (e.g. the LiDAR and
+        the map when a frozen perception's features are cached: what the step never reads)."""
+        samples = [self.samples[i] if exists(self.samples) else self.dataset[i] for i in indices]
+        if drop:
+            samples = [{k: v for k, v in s.items() if k not in drop} for s in samples]
+        return self.collate(samples)
 
-    def batches(self, lists: Sequence[Sequence[int]]) -> Iterator[dict]:
+    def batches(self, lists: Sequence[Sequence[int]], drop: Sequence[str] = ()) -> Iterator[dict]:
+        """The batches of ``lists`` in order (``drop`` as :meth:`batch`; with DataLoader workers
+        the keys are built and dropped after the batch arrives)."""
         if exists(self.samples) or self.num_workers == 0:
             for indices in lists:
-                yield self.batch(indices)
+                yield self.batch(indices, drop)
+            return
+        if drop:
+            for b in self.batches(lists):
+                yield {k: v for k, v in b.items() if k not in drop}
             return
         if self._loader is None:
             from riskmm.data import make_loader

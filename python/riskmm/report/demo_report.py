@@ -228,7 +228,9 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
         f"| mean learned ego map over the train split | {_num(refm['mean_map']['risk_lift'], 2)} "
         f"| {_num(ab['mean_map']['ade'])} | [{_num(ab['mean_map']['ci95'][0])}, "
         f"{_num(ab['mean_map']['ci95'][1])}] |",
-        f"| uniform | 1 | {_num(ab['uniform_risk_map']['ade'])} | "
+        f"| uniform (first seed; riskmm's first seed: "
+        f"{_num(ab['uniform_risk_map']['ade_learned_map'])} m) | 1 | "
+        f"{_num(ab['uniform_risk_map']['ade'])} | "
         f"[{_num(ab['uniform_risk_map']['ci95'][0])}, "
         f"{_num(ab['uniform_risk_map']['ci95'][1])}] |",
         f"| fixed Gaussian 12 m ahead (σ 12 m) | {_num(refm['gaussian']['risk_lift'], 2)} "
