@@ -171,6 +171,43 @@ def test_the_expert_reproduces_the_recorded_scene(tmp_path):
     assert checked > 50
 
 
+def test_an_episode_from_a_prepared_set_up_is_the_episode_from_a_fresh_one():
+    """``run_policies`` sets each scene up once: an episode started from that set-up (a deep
+    copy) is, step for step, the one a fresh set-up gives, and the set-up is left as it was."""
+    from riskmm.data.synth.scene import setup_scene
+    from riskmm.drive import RulePolicy
+    from riskmm.drive.closed_loop import run_episode
+
+    sc = {"kind": "crossroad", "seed": 3, "index": 1}
+    cfg = replace(SYN, warmup_s=2.0)
+    prepared = setup_scene(sc["kind"], sc["seed"], sc["index"], cfg)
+    before = [(v.track_id, v.s, v.v) for v in prepared.traffic.vehicles]
+    fresh_expert = run_episode(sc, "expert", "expert", cfg, 3.0)
+    for _ in range(2):  # the second run would differ if the first had moved the set-up
+        expert = run_episode(sc, "expert", "expert", cfg, 3.0, prepared=prepared)
+        assert expert.s_path == fresh_expert.s_path
+        fresh = run_episode(sc, RulePolicy("route_cv"), "route_cv", cfg, 3.0, expert.s_path)
+        again = run_episode(
+            sc, RulePolicy("route_cv"), "route_cv", cfg, 3.0, expert.s_path, prepared=prepared
+        )
+        assert len(again.records) == len(fresh.records) > 10
+        for a, b in zip(again.records, fresh.records, strict=True):
+            np.testing.assert_array_equal(a.ego, b.ego)
+            assert [(o.track_id, o.x, o.y, o.yaw) for o in a.objects] == [
+                (o.track_id, o.x, o.y, o.yaw) for o in b.objects
+            ]
+        assert again.metrics == fresh.metrics
+    assert [(v.track_id, v.s, v.v) for v in prepared.traffic.vehicles] == before
+    # what a Driver sees: the same LiDAR from every agent
+    w_fresh, w_prep = World(**sc, synth=cfg), World(**sc, synth=cfg, prepared=prepared)
+    f_fresh, f_prep = w_fresh.frame(w_fresh.net.vector_map()), w_prep.frame(w_prep.net.vector_map())
+    assert len(f_prep["agents"]) == len(f_fresh["agents"]) == 4
+    for a, b in zip(f_prep["agents"], f_fresh["agents"], strict=True):
+        assert len(a["points"]) > 0
+        np.testing.assert_array_equal(a["points"], b["points"])
+        np.testing.assert_array_equal(a["lidar_pose"], b["lidar_pose"])
+
+
 # ---------------------------------------------------------------------------------------------
 # the Driver
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -232,3 +233,53 @@ def test_eval_cli_json_of_the_real_model_has_every_key_its_intervals_and_the_ris
             if v is not None and lo is not None:
                 assert lo - 1e-9 <= v <= hi + 1e-9, (name, k)
     assert res["meta"]["scenes"] >= 1 and res["meta"]["batch_size"] == 3
+
+
+def test_a_shared_perception_gives_every_model_the_numbers_of_its_own_evaluation(data):
+    """Two models with one frozen perception (their planners differ): evaluating the second
+    with the perception dict the first filled (its perception outputs, decoded detection terms,
+    occupancy terms, reference terms and conflict cells kept per batch) gives exactly the
+    numbers of evaluating it alone; it decodes no detection and runs no perception."""
+    from riskmm.data import V2XSampleDataset
+    from riskmm.engine import SampleSource
+    from riskmm.models import build_model
+
+    cfg = load_config("demo")
+    torch.manual_seed(0)
+    first = build_model(cfg)
+    torch.manual_seed(1)
+    second = build_model(cfg)
+    prefixes = tuple(f"{n}." for n in first.PERCEPTION)
+    second.load_state_dict(
+        {k: v for k, v in first.state_dict().items() if k.startswith(prefixes)}, strict=False
+    )
+    with torch.no_grad():  # a planner unlike the first's (an untrained one starts at zero cost)
+        for name, p in second.named_parameters():
+            if not name.startswith(prefixes):
+                p.add_(0.3 * torch.randn_like(p))
+    src = SampleSource(V2XSampleDataset(data, "test", cfg.data), in_memory=True)
+    alone = evaluate(second, src, cfg, n_boot=20, batch_size=2)
+    shared: dict = {}
+    evaluate(first, src, cfg, n_boot=20, batch_size=2, perception=shared)
+    calls = {"detect": 0, "perception": 0}
+    for name in calls:
+        fn = getattr(second, name)
+
+        def counted(*a, _fn=fn, _name=name, **k):
+            calls[_name] += 1
+            return _fn(*a, **k)
+
+        setattr(second, name, counted)
+    again = evaluate(second, src, cfg, n_boot=20, batch_size=2, perception=shared)
+    assert calls == {"detect": 0, "perception": 0}
+    assert alone["meta"]["planning_scenarios"] > 0
+    assert alone["metrics"]["ade"] != evaluate(first, src, cfg, n_boot=0)["metrics"]["ade"]
+    exact = lambda d: json.dumps(d, sort_keys=True)  # noqa: E731 (NaN == NaN, bit for bit)
+    alone["metrics"].pop("latency_ms"), again["metrics"].pop("latency_ms")
+    for part in ("metrics", "references", "ci95", "references_ci95"):
+        assert exact(again[part]) == exact(alone[part]), part
+    for kind in ("metrics", "route_cv", "constant_velocity"):
+        a, b = alone["ratio_tables"][kind], again["ratio_tables"][kind]
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(b[k], a[k], err_msg=f"{kind} {k}")

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from riskmm.data.route import COMMANDS, LaneGraph, route_in_frame
+from riskmm.data.synth.scene import setup_scene
 from riskmm.drive.world import EGO_ID, KEY_STEP, StepRecord, Tracker, World, plan_to_world
 from riskmm.frames import KEY_DT
 
@@ -109,14 +110,19 @@ def run_episode(
     horizon_s: float,
     expert_s: Sequence[float] | None = None,
     keep_frames: bool = False,
+    prepared=None,
 ) -> Episode:
     """One episode of ``policy`` (``"expert"``, a :class:`RulePolicy` or a
     :class:`DriverPolicy`) in the world of ``scene`` (``kind``, ``seed``, ``index``), up to
     ``horizon_s``, a collision or leaving the drivable area. ``expert_s``: the expert's arc
-    length along the ego's route at every step (for ``progress``; None: this is the expert)."""
+    length along the ego's route at every step (for ``progress``; None: this is the expert).
+    ``prepared``: the scene's ``setup_scene`` computed before (:class:`World`; the same
+    episode)."""
     t0 = time.perf_counter()
     expert = policy == "expert"
-    world = World(scene["kind"], scene["seed"], scene["index"], synth, driven=not expert)
+    world = World(
+        scene["kind"], scene["seed"], scene["index"], synth, driven=not expert, prepared=prepared
+    )
     vmap = world.net.vector_map() if not expert else None
     tracker = Tracker(world.wheelbase)
     if not expert:
@@ -325,9 +331,11 @@ def run_policies(
 
     out: dict[str, list[Episode]] = {name: [] for name in policies} if done is None else done
     out.update({name: [] for name in policies})
-    expert_paths = []
+    expert_paths, prepared = [], []
     for sc in tqdm(scenes, desc="expert", disable=not progress):
-        ep = run_episode(sc, "expert", "expert", synth, horizon_s)
+        # each scene is set up once (warm-up, CAV choice) and every policy starts from a copy
+        prepared.append(setup_scene(sc["kind"], sc["seed"], sc["index"], synth))
+        ep = run_episode(sc, "expert", "expert", synth, horizon_s, prepared=prepared[-1])
         expert_paths.append(ep.s_path)
         if "expert" in policies:
             out["expert"].append(ep)
@@ -336,9 +344,10 @@ def run_policies(
             continue
         for i, sc in enumerate(tqdm(scenes, desc=name, disable=not progress)):
             keep = bool(keep_frames and keep_frames(name, i))
-            out[name].append(
-                run_episode(sc, pol, name, synth, horizon_s, expert_paths[i], keep_frames=keep)
+            ep = run_episode(
+                sc, pol, name, synth, horizon_s, expert_paths[i], keep, prepared=prepared[i]
             )
+            out[name].append(ep)
     return out
 
 

@@ -27,6 +27,7 @@ random numbers except the generator's own (spawns) and the LiDAR's seeded range 
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -142,16 +143,24 @@ class StepRecord:
 
 @dataclass
 class World:
-    """One closed-loop episode's world (module docstring). ``driven``: False for the expert."""
+    """One closed-loop episode's world (module docstring). ``driven``: False for the expert.
+    ``prepared``: this scene's :func:`setup_scene` computed before (the warm-up and the CAV
+    choice, ~1 s a scene; several policies on one scene share it): the world starts from a deep
+    copy of it, exactly as from a fresh set-up."""
 
     kind: str
     seed: int
     index: int
     synth: SynthConfig = field(default_factory=SynthConfig)
     driven: bool = True
+    prepared: SceneSetup | None = field(default=None, repr=False)
 
     def __post_init__(self):
-        self.setup: SceneSetup = setup_scene(self.kind, self.seed, self.index, self.synth)
+        if self.prepared is None:
+            self.setup: SceneSetup = setup_scene(self.kind, self.seed, self.index, self.synth)
+        else:
+            self.setup = copy.deepcopy(self.prepared)
+            self.prepared = None  # the world never touches the caller's set-up
         self.net, self.traffic = self.setup.net, self.setup.traffic
         self.ego = next(v for v in self.traffic.vehicles if v.track_id == EGO_ID)
         self.route = self.net.routes[self.ego.route]
@@ -162,9 +171,9 @@ class World:
         self.s_start = float(self.ego.s)
         if self.driven:
             self.ego.pose = (x, y, yaw)
-        self.beams = {
-            id(s): uniform_beams(s.beams, *s.fov_deg)
-            for s in (self.synth.cav_lidar, self.synth.infra_lidar)
+        self.beams = {  # per sensor of this world's agents (a prepared set-up holds copies)
+            id(a.sensor): uniform_beams(a.sensor.beams, *a.sensor.fov_deg)
+            for a in self.setup.agents
         }
         lanes = [np.asarray(seg.points, np.float64) for seg in self.net.lanes.values()]
         self._seg_a = np.concatenate([p[:-1] for p in lanes])

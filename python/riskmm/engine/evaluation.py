@@ -189,10 +189,22 @@ def _new_accumulator(cfg: Config):
 
 
 class _Tee:
-    """Feeds every ``add_*`` call to several accumulators (the split's and the scene's)."""
+    """Feeds every ``add_*`` call to several accumulators (the split's and the scene's, of equal
+    parameters): :meth:`add` computes a metric's terms once (``MetricAccumulator.<what>_terms``)
+    and adds them to each."""
 
     def __init__(self, *accs):
         self.accs = accs
+
+    def terms(self, what: str, *args):
+        return getattr(self.accs[0], f"{what}_terms")(*args)
+
+    def add_terms(self, what: str, terms) -> None:
+        for a in self.accs:
+            getattr(a, f"add_{what}_terms")(terms)
+
+    def add(self, what: str, *args) -> None:
+        self.add_terms(what, self.terms(what, *args))
 
     def __getattr__(self, name):
         def call(*args, **kwargs):
@@ -342,15 +354,25 @@ def _accumulate(
     every = list(range(0, len(source), batch_size))
     share = -(-len(every) // world)
     starts = every[rank * share : (rank + 1) * share]
+    sig = _decode_signature(model)
     for start in tqdm(starts, desc=desc, unit="batch", disable=not progress):
         idx = list(range(start, min(start + batch_size, len(source))))
         batch = to_device(source.batch(idx), device)
         tees = [accs.tees(str(s)) for s in batch["scenario"]]
-        outputs, dets = _forward(model, batch, perception, device, accs)
-        _add_detections(tees, dets, batch, cfg)
-        _add_occupancy(tees, outputs, batch)
-        _add_planning(tees, outputs, batch, cfg)
-        accs.has_risk |= _add_risk(tees, outputs, batch, getattr(model, "risk_map", None), ref_maps)
+        key = None if perception is None else _batch_key(batch)
+        outputs, dets = _forward(model, batch, perception, key, device, accs)
+        # What depends only on the batch and the shared perception is computed once per batch
+        # and kept in ``perception`` (the same numbers for every model sharing it): the
+        # detection / prediction terms (given the decoding settings), the occupancy terms of a
+        # perception that includes the occupancy head, the references' planning terms and the
+        # conflict cells.
+        memo = _Memo(perception, key)
+        _add_detections(tees, dets, outputs, model, batch, cfg, memo.at("detection", sig))
+        shared_occ = perception is not None and "occupancy" in perception[key]
+        _add_occupancy(tees, outputs, batch, memo.at("occupancy") if shared_occ else _Memo())
+        _add_planning(tees, outputs, batch, cfg, memo.at("references"))
+        risk_map = getattr(model, "risk_map", None)
+        accs.has_risk |= _add_risk(tees, outputs, batch, risk_map, ref_maps, memo)
         accs.bits.extend(_bits(outputs, batch, cfg, len(idx)))
     if world > 1:
         import torch.distributed as td
@@ -361,21 +383,57 @@ def _accumulate(
     return accs
 
 
-def _forward(model, batch, perception, device, accs: _Accumulators):
-    """Stage 2 of ``model`` on ``batch`` (the shared perception when given), timed: ``(outputs,
-    detections)``."""
+def _batch_key(batch: dict) -> tuple:
+    """The samples of a batch, (scenario, ego, timestamp) each: a shared perception's key."""
+    return tuple(zip(batch["scenario"], batch["ego_id"], batch["timestamp"], strict=True))
+
+
+def _decode_signature(model: nn.Module) -> tuple | None:
+    """The settings :meth:`RiskMM.detect` decodes the perception's heads with (None: unknown,
+    so decoded terms are not shared)."""
+    c = getattr(model, "config", None)
+    if c is None or not hasattr(model, "detect"):
+        return None
+    keys = ("score_threshold", "pre_nms_top_k", "nms_iou", "max_detections", "anchor_sizes")
+    return tuple(repr(getattr(c, k, None)) for k in (*keys, "anchor_z", "anchor_yaws"))
+
+
+class _Memo:
+    """Values computed once per batch and kept in the shared perception dict under ``(tag,
+    batch key, *extra)`` (:func:`_accumulate`); without a perception dict (or with an extra of
+    None: not shareable) every value is computed."""
+
+    def __init__(self, store: dict | None = None, key: tuple | None = None, tag: tuple = ()):
+        self.store, self.key, self.tag = store, key, tag
+
+    def at(self, *tag) -> _Memo:
+        shareable = self.store is not None and all(t is not None for t in tag)
+        return _Memo(self.store if shareable else None, self.key, (*self.tag, *tag))
+
+    def get(self, compute: Callable[[], object]):
+        if self.store is None:
+            return compute()
+        k = (self.tag, self.key)
+        if k not in self.store:
+            self.store[k] = compute()
+        return self.store[k]
+
+
+def _forward(model, batch, perception, key, device, accs: _Accumulators):
+    """Stage 2 of ``model`` on ``batch`` (the shared perception ``perception[key]`` when given),
+    timed: ``(outputs, detections)``; with a shared perception the detections are left to
+    :func:`_add_detections` (None), which decodes them only when it has not kept their terms."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     t0 = time.perf_counter()
     if perception is None:
         outputs = model(batch, stage=2)
     else:
-        key = tuple(zip(batch["scenario"], batch["ego_id"], batch["timestamp"], strict=True))
         if key not in perception:
             perception[key] = perception_outputs(model, batch)
             t0 = time.perf_counter()  # the perception is shared: time the planning stage
         outputs = model(batch, stage=2, features=perception[key])
-    dets = model.detect(outputs)
+    dets = model.detect(outputs) if perception is None else None
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     accs.latency.append(1000.0 * (time.perf_counter() - t0) / len(batch["scenario"]))
@@ -383,66 +441,102 @@ def _forward(model, batch, perception, device, accs: _Accumulators):
     return outputs, dets
 
 
-def _add_detections(tees, dets, batch, cfg) -> None:
-    """AP (boxes, BEV) and EPA (detections with their futures) per sample."""
-    for b, det in enumerate(dets):
-        m = _np(batch["gt_mask"][b]).astype(bool)
-        gt = _np(batch["gt_boxes"][b])[m]
-        pb, ps = _np(det["boxes"]).astype(np.float64), _np(det["scores"]).astype(np.float64)
-        tees[b]["model"].add_detection(box7_to_5(pb), ps, box7_to_5(gt).astype(np.float64))
-        fut = _np(det["future"]).astype(np.float64).reshape(len(pb), cfg.data.future, 2)
-        tees[b]["model"].add_prediction(
-            pb[:, :2],
-            fut,
-            gt[:, :2],
-            _np(batch["gt_future"][b])[m],
-            _np(batch["gt_future_valid"][b])[m].astype(bool),
-            pred_scores=ps,
-        )
+def _add_detections(tees, dets, outputs, model, batch, cfg, memo: _Memo) -> None:
+    """AP (boxes, BEV) and EPA (detections with their futures) per sample (``dets``: the
+    decoded detections, or None to decode ``outputs`` when the terms are not kept)."""
+
+    def terms():
+        decoded = model.detect(outputs) if dets is None else dets
+        out = []
+        for b, det in enumerate(decoded):
+            m = _np(batch["gt_mask"][b]).astype(bool)
+            gt = _np(batch["gt_boxes"][b])[m]
+            pb, ps = _np(det["boxes"]).astype(np.float64), _np(det["scores"]).astype(np.float64)
+            gt5 = box7_to_5(gt).astype(np.float64)
+            fut = _np(det["future"]).astype(np.float64).reshape(len(pb), cfg.data.future, 2)
+            gt_fut = _np(batch["gt_future"][b])[m]
+            gt_valid = _np(batch["gt_future_valid"][b])[m].astype(bool)
+            tee = tees[b]["model"]
+            out.append(
+                (
+                    tee.terms("detection", box7_to_5(pb), ps, gt5),
+                    tee.terms("prediction", pb[:, :2], fut, gt[:, :2], gt_fut, gt_valid, ps),
+                )
+            )
+        return out
+
+    for b, (det_terms, pred_terms) in enumerate(memo.get(terms)):
+        tees[b]["model"].add_terms("detection", det_terms)
+        tees[b]["model"].add_terms("prediction", pred_terms)
 
 
-def _add_occupancy(tees, outputs, batch) -> None:
-    occ = np.round(_np(torch.sigmoid(outputs["occupancy"].float())), 4)
-    occ_gt = _np(batch["occupancy"])
-    for b, tee in enumerate(tees):
-        tee["model"].add_occupancy(occ[b : b + 1], occ_gt[b : b + 1])
+def _add_occupancy(tees, outputs, batch, memo: _Memo) -> None:
+    def terms():
+        occ = np.round(_np(torch.sigmoid(outputs["occupancy"].float())), 4)
+        occ_gt = _np(batch["occupancy"])
+        return [
+            tee["model"].terms("occupancy", occ[b : b + 1], occ_gt[b : b + 1])
+            for b, tee in enumerate(tees)
+        ]
+
+    for b, t in enumerate(memo.get(terms)):
+        tees[b]["model"].add_terms("occupancy", t)
 
 
-def _add_planning(tees, outputs, batch, cfg) -> None:
+def _add_planning(tees, outputs, batch, cfg, memo: _Memo) -> None:
     """ADE, CR and box-collision rate of the ego's plan and of the references (constant
     velocity, route_cv) against the GT ego future; samples without a full ego future are left
-    out."""
+    out. ``memo`` keeps the references' terms (they depend on the batch only)."""
     plan = _np(outputs["plan"]).astype(np.float64)
     steps = cfg.data.future + 1
     zero = np.zeros((1, 1, 3))
+    scenarios = []  # (sample, ego's row, GT plan, TTC inputs) of each planning scenario
     for b, row in enumerate(ego_rows(batch)):
         ego_v = int(torch.nonzero(batch["veh_is_ego"][b]).flatten()[0])
         if not bool(batch["veh_future_valid"][b, ego_v].all()):
             continue
-        planned = np.concatenate([zero, plan[row][None]], 1)
         gt_plan = np.concatenate([zero, _np(batch["veh_future"][b, ego_v])[None]], 1)
-        speed = float(batch["veh_speed"][b, ego_v])
-        const = np.zeros((1, steps, 3))
-        const[0, :, 0] = speed * _DT * np.arange(steps)
         size = _np(batch["veh_size"][b, ego_v])[None].astype(np.float64)
         agents, agent_size, valid = _gt_agents(batch, b)
-        inputs = (size, agents[None], agent_size[None], valid[None])
-        tees[b]["model"].add_planning(planned, gt_plan, *inputs)
-        tees[b]["cv"].add_planning(const, gt_plan, *inputs)
-        if "veh_route" in batch:
-            rcv = route_cv_plan(batch["veh_route"][b, ego_v], speed, steps - 1)
-            tees[b]["route_cv"].add_planning(np.concatenate([zero, rcv[None]], 1), gt_plan, *inputs)
+        scenarios.append(
+            (b, ego_v, row, gt_plan, (size, agents[None], agent_size[None], valid[None]))
+        )
+
+    def reference_terms():
+        out = []
+        for b, ego_v, _, gt_plan, inputs in scenarios:
+            speed = float(batch["veh_speed"][b, ego_v])
+            const = np.zeros((1, steps, 3))
+            const[0, :, 0] = speed * _DT * np.arange(steps)
+            refs = {"cv": tees[b]["cv"].terms("planning", const, gt_plan, *inputs)}
+            if "veh_route" in batch:
+                rcv = route_cv_plan(batch["veh_route"][b, ego_v], speed, steps - 1)
+                rcv = np.concatenate([zero, rcv[None]], 1)
+                refs["route_cv"] = tees[b]["route_cv"].terms("planning", rcv, gt_plan, *inputs)
+            out.append(refs)
+        return out
+
+    for (b, _, row, gt_plan, inputs), refs in zip(
+        scenarios, memo.get(reference_terms), strict=True
+    ):
+        planned = np.concatenate([zero, plan[row][None]], 1)
+        tees[b]["model"].add("planning", planned, gt_plan, *inputs)
+        for kind, t in refs.items():
+            tees[b][kind].add_terms("planning", t)
 
 
-def _add_risk(tees, outputs, batch, risk_map, ref_maps) -> bool:
+def _add_risk(tees, outputs, batch, risk_map, ref_maps, memo: _Memo) -> bool:
     """risk_lift / risk_entropy of the ego's row of W_r, and of each reference map, on the same
-    conflict cells; returns whether the model has a risk map to measure."""
+    conflict cells (kept in ``memo``: they depend on the batch and the grid only); returns whether
+    the model has a risk map to measure."""
     from riskmm.metrics import risk as risk_metrics
 
     if outputs.get("risk_map") is None or risk_map is None:
         return False
     rows = ego_rows(batch)
-    cells = risk_metrics.batch_conflict_cells(batch, risk_map.centres, risk_map.grid)[rows]
+    cells = memo.at("conflict_cells", repr(risk_map.grid)).get(
+        lambda: risk_metrics.batch_conflict_cells(batch, risk_map.centres, risk_map.grid)[rows]
+    )
     w = outputs["risk_map"][rows]
     maps = {"model": w}
     for name, ref in ref_maps.items():

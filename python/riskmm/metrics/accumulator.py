@@ -169,7 +169,18 @@ class MetricAccumulator:
 
     def add_detection(self, pred_boxes: object, pred_scores: object, gt_boxes: object) -> None:
         """One frame: ``pred_boxes [P, 5]``, ``pred_scores [P]``, ``gt_boxes [G, 5]``."""
-        scores, tp, n_gt = frame_matches(pred_boxes, pred_scores, gt_boxes, self.iou_thresholds)
+        self.add_detection_terms(self.detection_terms(pred_boxes, pred_scores, gt_boxes))
+
+    # Every ``add_<x>(...)`` is ``add_<x>_terms(<x>_terms(...))``: the terms depend only on the
+    # arguments and on this accumulator's parameters, so one computation can feed several
+    # accumulators of equal parameters (a split's and a scene's) or be kept and added again.
+
+    def detection_terms(self, pred_boxes: object, pred_scores: object, gt_boxes: object):
+        """What :meth:`add_detection` adds for one frame (the per-frame greedy matches)."""
+        return frame_matches(pred_boxes, pred_scores, gt_boxes, self.iou_thresholds)
+
+    def add_detection_terms(self, terms) -> None:
+        scores, tp, n_gt = terms
         self._det_scores.append(scores)
         self._det_tp.append(tp)
         self._det_gt += n_gt
@@ -186,6 +197,20 @@ class MetricAccumulator:
     ) -> None:
         """One frame: ``pred_pos [N, 2]``, ``pred_future [N, 6, 2]``, ``gt_pos [M, 2]``,
         ``gt_future [M, 6, 2]``, ``gt_valid [M, 6]``, optional ``pred_scores [N]``."""
+        self.add_prediction_terms(
+            self.prediction_terms(pred_pos, pred_future, gt_pos, gt_future, gt_valid, pred_scores)
+        )
+
+    def prediction_terms(
+        self,
+        pred_pos: object,
+        pred_future: object,
+        gt_pos: object,
+        gt_future: object,
+        gt_valid: object,
+        pred_scores: object | None = None,
+    ) -> tuple[int, int, int]:
+        """What :meth:`add_prediction` adds for one frame: (hits, false positives, counted GT)."""
         if pred_scores is not None:
             pp = floats(pred_pos, "pred_pos", (None, 2), "[N, 2]")
             s = floats(pred_scores, "pred_scores", (pp.shape[0],), f"[{pp.shape[0]}]")
@@ -197,16 +222,25 @@ class MetricAccumulator:
                     f"pred_future: expected shape [{pp.shape[0]}, F, 2], got {tuple(pf.shape)}"
                 )
             pred_future = pf[keep]
-        h, f, c = epa_counts(
+        return epa_counts(
             pred_pos, pred_future, gt_pos, gt_future, gt_valid, self.gate, self.fde_threshold
         )
+
+    def add_prediction_terms(self, terms) -> None:
+        h, f, c = terms
         self._epa = [self._epa[0] + h, self._epa[1] + f, self._epa[2] + c]
         self._pred_frames += 1
 
     def add_occupancy(self, pred: object, gt: object) -> None:
         """One frame (or batch): ``pred``, ``gt`` of shape ``[..., T, H, W]``."""
-        counts = auc_counts(pred, gt)
-        inter, denom = soft_iou_sums(pred, gt)
+        self.add_occupancy_terms(self.occupancy_terms(pred, gt))
+
+    def occupancy_terms(self, pred: object, gt: object):
+        """What :meth:`add_occupancy` adds: the AUC counts and the Soft-IoU sums."""
+        return auc_counts(pred, gt), *soft_iou_sums(pred, gt)
+
+    def add_occupancy_terms(self, terms) -> None:
+        counts, inter, denom = terms
         if self._occ_inter is not None and self._occ_inter.shape != inter.shape:
             raise ValueError(
                 f"pred: has {inter.shape[0]} steps, earlier frames had {self._occ_inter.shape[0]}"
@@ -247,6 +281,20 @@ class MetricAccumulator:
             ego_size: ``[B, 2]``; agents ``[B, N, T, 3]``; agent_size ``[B, N, 2]``;
                 valid ``[B, N, T]`` (GT agents, the inputs of the TTC op).
         """
+        self.add_planning_terms(
+            self.planning_terms(plan, gt_plan, ego_size, agents, agent_size, valid)
+        )
+
+    def planning_terms(
+        self,
+        plan: object,
+        gt_plan: object,
+        ego_size: object,
+        agents: object,
+        agent_size: object,
+        valid: object,
+    ) -> dict:
+        """What :meth:`add_planning` adds: the four flag arrays and the displacement sum."""
         p, g = to_numpy(plan, "plan"), to_numpy(gt_plan, "gt_plan")
         if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] < 2:
             raise ValueError(f"plan: expected shape [B, T, 3] with T >= 2, got {tuple(p.shape)}")
@@ -262,11 +310,14 @@ class MetricAccumulator:
             "box_cr_gt": box_collision_flags(gt_plan, *inputs),
         }
         b, f = p.shape[0], p.shape[1] - 1
-        if b:
-            err = ade(p[:, 1:, :2], g[:, 1:, :2])
-            self._ade_sum += err * b * f
-            self._ade_n += b * f
-        for k, v in flags.items():
+        err = ade(p[:, 1:, :2], g[:, 1:, :2]) if b else 0.0
+        return {"flags": flags, "ade_sum": err * b * f, "ade_n": b * f}
+
+    def add_planning_terms(self, terms: dict) -> None:
+        if terms["ade_n"]:
+            self._ade_sum += terms["ade_sum"]
+            self._ade_n += terms["ade_n"]
+        for k, v in terms["flags"].items():
             self._flags[k].append(v)
 
     #: The metrics that are a ratio of two sums over samples (so a resample's value is a ratio of
