@@ -83,6 +83,8 @@ def main() -> int:
     med = {k: 1000 * statistics.median(v) for k, v in parts.items() if v}
     tot = 1000 * statistics.median(total)
     lines = [
+        "## closed loop: one key frame, timed by part (issue 21)",
+        "",
         f"Command: `PYTHONPATH=python python benches/closed_loop.py"
         f"{' --checkpoint ' + args.checkpoint if args.checkpoint else ''} --episodes "
         f"{args.episodes}` ({machine()}). Demo config"
