@@ -389,3 +389,46 @@ def test_riskmm_drive_runs_rule_policies_and_writes_the_json(tmp_path):
             lo, hi = p["aggregate"][f"{k}_ci95"]
             assert lo <= p["aggregate"][k] <= hi
     assert rep["policies"]["expert"]["aggregate"]["progress"] == 1.0
+
+
+def test_ctrl_c_during_riskmm_drive_exits_130_after_writing_the_episodes_done(tmp_path):
+    """Issue 21: Ctrl-C exits 130 in one line, and closed_loop.json holds what was done."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import riskmm
+    from _signals import default_signals
+
+    root = str(Path(riskmm.__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    out = tmp_path / "d"
+    args = ["drive", "--policy", "route_cv", "--scenes", "400", "--horizon-s", "2"]
+    args += ["--beams", "4", "--azimuths", "64", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "riskmm", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        preexec_fn=default_signals,
+    )
+    deadline = time.monotonic() + 120
+    while not out.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(8.0)  # some expert episodes (a few tenths of a second each) are done by then
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("riskmm drive: interrupted"), err[-2000:]
+    rep = json.loads((out / "closed_loop.json").read_text())
+    assert rep["settings"]["interrupted"] is True
+    assert set(rep["policies"]) == {"expert", "route_cv"}
+    expert = rep["policies"]["expert"]["episodes"]
+    assert 0 < len(expert) < 400
+    assert all(e["progress"] == 1.0 and 0.0 <= e["score"] <= 1.0 for e in expert)
