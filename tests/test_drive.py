@@ -432,3 +432,45 @@ def test_ctrl_c_during_riskmm_drive_exits_130_after_writing_the_episodes_done(tm
     expert = rep["policies"]["expert"]["episodes"]
     assert 0 < len(expert) < 400
     assert all(e["progress"] == 1.0 and 0.0 <= e["score"] <= 1.0 for e in expert)
+
+
+@pytest.mark.parametrize("delay_ms", [0, 50, 100, 150, 220, 250, 400])
+def test_the_drivers_delay_picks_the_frame_the_samples_delay_rule_picks(delay_ms):
+    """The Driver's message of another agent under ``data.delay_ms`` is the frame
+    ``riskmm.data.sample``'s delay rule gives (whole raw steps, rounded half up)."""
+    from collections import deque
+
+    from riskmm.config import load_config
+    from riskmm.data.sample import _sent_timestamp
+    from riskmm.drive.driver import _Received
+
+    model, _ = _model()
+    cfg = load_config("demo", [f"data.delay_ms={delay_ms}"])
+    drv = Driver(model, cfg, "cpu")
+    rng = np.random.default_rng(delay_ms)
+    have = sorted(int(s) for s in rng.choice(np.arange(0, 60), size=35, replace=False))
+    drv._hist[2] = deque(_Received(0.1 * s, np.zeros((0, 4), np.float32), np.eye(4)) for s in have)
+    for t in range(20, 60):
+        want = _sent_timestamp(dict.fromkeys(have), t, cfg.data.delay_steps)
+        got = drv._sent(2, 0.1 * t)
+        assert (None if got is None else round(got.t / 0.1)) == want, (t, want, got)
+
+
+def test_a_refused_frame_leaves_the_driver_as_it_was(tiny):
+    """Every check runs before the driver keeps anything: the corrected frame is then taken."""
+    model, cfg = _model()
+    drv = Driver(model, cfg, "cpu")
+    for bad in (dict(ego_size=(0.0, 2.0)), dict(command="uturn")):
+        f = {**_frame(tiny), **bad}
+        with pytest.raises(ValueError, match="ego_size" if "ego_size" in bad else "command"):
+            drv.step(f)
+        assert drv._hist == {} and drv._last_t is None
+    assert drv.step(_frame(tiny)).plan.shape == (cfg.data.future, 3)
+
+
+@pytest.mark.parametrize("plan", [np.full((7, 3), np.nan), np.zeros((1, 3)), np.zeros((7, 2))])
+def test_the_tracker_refuses_a_plan_it_cannot_follow(plan):
+    from riskmm.drive.world import Tracker
+
+    with pytest.raises(ValueError, match="plan"):
+        Tracker(2.7).set_plan(plan, 0.0)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -79,8 +80,8 @@ def _run(args) -> int:
 
     if args.scenes < 1:
         raise ValueError(f"--scenes: must be >= 1, got {args.scenes}")
-    if not args.horizon_s > 0:
-        raise ValueError(f"--horizon-s: must be > 0, got {args.horizon_s}")
+    if not (args.horizon_s > 0 and math.isfinite(args.horizon_s)):
+        raise ValueError(f"--horizon-s: must be a finite number > 0, got {args.horizon_s}")
     if args.delay_ms < 0:
         raise ValueError(f"--delay-ms: must be >= 0, got {args.delay_ms}")
     ckpts = _checkpoints(args.checkpoint)

@@ -56,7 +56,7 @@ class RulePolicy:
         if name not in ("constant_velocity", "route_cv"):
             raise ValueError(f"policy: expected constant_velocity or route_cv, got {name!r}")
         self.name, self.steps = name, steps
-        self._graphs: dict[int, LaneGraph] = {}
+        self._graph: tuple | None = None  # (vmap, its LaneGraph): an episode has one map
 
     def reset(self) -> None:
         pass
@@ -69,7 +69,9 @@ class RulePolicy:
         from riskmm.engine.evaluation import route_cv_plan
 
         vmap = frame["map"]
-        graph = self._graphs.setdefault(id(vmap), LaneGraph(vmap))
+        if self._graph is None or self._graph[0] is not vmap:
+            self._graph = (vmap, LaneGraph(vmap))
+        graph = self._graph[1]
         route, _ = graph.route((x, y, yaw), COMMANDS.index(frame["command"]))
         return route_cv_plan(route_in_frame(route, (x, y, yaw)), v, self.steps)
 

@@ -48,7 +48,7 @@ from riskmm.data.route import COMMANDS, LaneGraph, one_hot, route_in_frame
 from riskmm.data.sample import crop_box
 from riskmm.data.transforms import invert, x_to_world, yaw_of
 from riskmm.data.vector_map import VectorMap, iter_polylines
-from riskmm.frames import KEY_DT
+from riskmm.frames import KEY_DT, RAW_DT
 
 _EYE4 = np.eye(4)
 MAP_REACH = 100.0  # m: some map feature must lie this close to the ego (else: the wrong frame?)
@@ -88,7 +88,7 @@ class Driver:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model.to(self.device).eval()
         self.lo, self.hi = crop_box(cfg.data)
-        self._maps: dict[int, tuple] = {}
+        self._map: tuple | None = None  # the last map's (vmap, segments, lane graph, points)
         self.reset()
 
     @classmethod
@@ -151,10 +151,26 @@ class Driver:
                 f"timestamp_s: the ego's {t} s does not come after the last frame's "
                 f"{self._last_t} s"
             )
-        if self.model.config.route_command:
-            cmd = frame.get("command")
-            if cmd not in COMMANDS:
-                raise ValueError(f"command: expected one of {COMMANDS}, got {cmd!r}")
+        cmd = frame.get("command")
+        if self.model.config.route_command and cmd not in COMMANDS:
+            raise ValueError(f"command: expected one of {COMMANDS}, got {cmd!r}")
+        if cmd is not None and cmd not in COMMANDS:
+            raise ValueError(f"command: expected one of {COMMANDS} or None, got {cmd!r}")
+        size = frame.get("ego_size", self.cfg.data.ego_size)
+        try:
+            length, width = (float(v) for v in size)
+        except (TypeError, ValueError):
+            raise ValueError("ego_size: expected (length, width) in metres") from None
+        if not (length > 0 and width > 0):
+            raise ValueError("ego_size: length and width must be > 0")
+        ego_pose = next(a for a in agents if int(a["agent_id"]) == ego)["lidar_pose"]
+        ego_xy = np.asarray(ego_pose, np.float64)[:2]
+        allp = self._map_entry(frame["map"])[3]
+        if len(allp) and np.hypot(*(allp - ego_xy).T).min() > MAP_REACH:
+            raise ValueError(
+                f"map: no map feature within {MAP_REACH:.0f} m of the ego at ({ego_xy[0]:.1f}, "
+                f"{ego_xy[1]:.1f}): is the map in the world frame of the lidar poses?"
+            )
 
     # -- one step ----------------------------------------------------------------------------
 
@@ -215,9 +231,7 @@ class Driver:
         q = self._hist.get(aid)
         if not q:
             return None
-        d = self.cfg.data.delay_ms / 1000.0
-        if d > 0:
-            d = round(d / 0.1) * 0.1  # whole raw steps, as delay_steps
+        d = self.cfg.data.delay_steps * RAW_DT  # whole raw steps, rounded as the samples'
         for r in reversed(q):
             if r.t <= t - d + 1e-6:
                 return r if r.t > t - d - KEY_DT + 1e-6 else None
@@ -225,10 +239,9 @@ class Driver:
 
     def _sample(self, frame: dict, ego: int, t: float) -> dict:
         cfg = self.cfg.data
-        now = {int(a["agent_id"]) for a in frame["agents"]}
         sent = {ego: self._hist[ego][-1]}
         for aid in sorted(self._hist):
-            if aid != ego and aid in now | set(self._hist):
+            if aid != ego:
                 r = self._sent(aid, t)
                 if r is not None:
                     sent[aid] = r
@@ -296,29 +309,28 @@ class Driver:
             "map_cell_index": torch.from_numpy(cell_index),
         }
 
-    def _map_cells(self, vmap: VectorMap, w2e: np.ndarray):
-        cfg = self.cfg.data
-        key = id(vmap)
-        if key not in self._maps or self._maps[key][0] is not vmap:
+    def _map_entry(self, vmap: VectorMap) -> tuple:
+        """(vmap, segments, lane graph, every map point [P, 2]) of the frame's map, built once
+        per map (the last one is kept: an episode has one)."""
+        if self._map is None or self._map[0] is not vmap:
+            cfg = self.cfg.data
             segs = map_segments(iter_polylines(vmap), cfg.map_waypoints, cfg.map_spacing)
             pts = [np.asarray(ln.polyline, np.float64)[:, :2] for ln in vmap.lanes]
             pts += [np.asarray(c.polygon, np.float64)[:, :2] for c in vmap.crosswalks]
             pts += [np.asarray(r.polyline, np.float64)[:, :2] for r in vmap.road_lines]
             allp = np.concatenate(pts) if pts else np.zeros((0, 2))
-            self._maps[key] = (vmap, segs, LaneGraph(vmap), allp)
-        _, segs, _, allp = self._maps[key]
-        ego_xy = invert(w2e)[:2, 3]
-        if len(allp) and np.hypot(*(allp - ego_xy).T).min() > MAP_REACH:
-            raise ValueError(
-                f"map: no map feature within {MAP_REACH:.0f} m of the ego at ({ego_xy[0]:.1f}, "
-                f"{ego_xy[1]:.1f}): is the map in the world frame of the lidar poses?"
-            )
+            self._map = (vmap, segs, LaneGraph(vmap), allp)
+        return self._map
+
+    def _map_cells(self, vmap: VectorMap, w2e: np.ndarray):
+        cfg = self.cfg.data
+        segs = self._map_entry(vmap)[1]
         return map_cell_features(segs, w2e, cfg.map_grid(), cfg.map_polylines, cfg.map_max_distance)
 
     def _ego_vehicle(self, frame: dict, ego: int, e2w: np.ndarray) -> dict:
         """The ego as the only planned vehicle: the samples' keys (``veh_*``)."""
         cfg = self.cfg.data
-        q = [r for r in self._hist[ego]]
+        q = self._hist[ego]
         p0 = _planar(e2w)
         heading = np.array([math.cos(p0[2]), math.sin(p0[2])])
         speed = accel = 0.0
@@ -335,16 +347,9 @@ class Driver:
                 pj = _planar(p2.to_world)
                 speed = float((3 * p0[:2] - 4 * pk[:2] + pj[:2]) @ heading) / (2 * KEY_DT)
                 accel = float((p0[:2] - 2 * pk[:2] + pj[:2]) @ heading) / KEY_DT**2
-        size = frame.get("ego_size", cfg.ego_size)
-        try:
-            length, width = (float(v) for v in size)
-        except (TypeError, ValueError):
-            raise ValueError("ego_size: expected (length, width) in metres") from None
-        if not (length > 0 and width > 0):
-            raise ValueError("ego_size: length and width must be > 0")
+        length, width = (float(v) for v in frame.get("ego_size", cfg.ego_size))  # checked
         cmd = COMMANDS.index(frame.get("command") or "straight")
-        vmap = frame["map"]
-        graph = self._maps[id(vmap)][2]
+        graph = self._map_entry(frame["map"])[2]
         route, on_lane = graph.route(p0, cmd)
         f = cfg.future
         return {

@@ -97,7 +97,13 @@ class Tracker:
     t0: float = 0.0
 
     def set_plan(self, plan_world: np.ndarray, t0: float) -> None:
-        self.plan, self.t0 = np.asarray(plan_world, np.float64), float(t0)
+        p = np.asarray(plan_world, np.float64)
+        if p.ndim != 2 or p.shape[0] < 2 or p.shape[1] != 3 or not np.isfinite(p).all():
+            raise ValueError(
+                f"plan: expected finite [K, 3] poses (the start and K - 1 >= 1 planned steps), "
+                f"got shape {p.shape}{'' if np.isfinite(p).all() else ' with NaN or inf'}"
+            )
+        self.plan, self.t0 = p, float(t0)
 
     def control(self, state: np.ndarray, t: float) -> tuple[float, float]:
         if self.plan is None:
