@@ -1,8 +1,10 @@
 """One rank of the shared-evaluation test (tests/test_distributed.py): ``evaluate(dist=...)`` of
 the stand-in model on toy batches over 2 gloo ranks; writes the batches this rank built and the
-metrics it got to ``OUT<rank>.json``."""
+metrics it got to ``OUT<rank>.json``. With ``RISKMM_EVAL_FAIL=1`` rank 1's last batch raises,
+and each rank writes the error it ended with instead."""
 
 import json
+import os
 import sys
 
 import torch
@@ -23,6 +25,8 @@ class Toy:
         return self.n
 
     def batch(self, indices):
+        if os.environ.get("RISKMM_EVAL_FAIL") == "1" and indices[0] == self.n - 1:
+            raise ValueError("toy: a broken sample")
         self.built.append(list(indices))
         b = toy_batch(self.cfg.data, batch_size=len(indices), seed=int(indices[0]))
         b["scenario"] = [f"scene_{i // 2}" for i in indices]
@@ -36,7 +40,13 @@ def main(out: str) -> None:
     torch.manual_seed(0)
     model = standin_factory(cfg)
     src = Toy(cfg, 6)
-    res = evaluate(model, src, cfg, n_boot=0, batch_size=1, dist=dist)
+    try:
+        res = evaluate(model, src, cfg, n_boot=0, batch_size=1, dist=dist)
+    except Exception as e:  # noqa: BLE001 - the failure test reads what each rank raised
+        with open(f"{out}{dist.rank}.json", "w") as f:
+            json.dump({"error": f"{type(e).__name__}: {e}"}, f)
+        torch.distributed.destroy_process_group()
+        return
     m = {k: v for k, v in res["metrics"].items() if k != "latency_ms"}
     with open(f"{out}{dist.rank}.json", "w") as f:
         json.dump({"built": src.built, "metrics": m, "scenes": res["meta"]["scenes"]}, f)

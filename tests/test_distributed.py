@@ -270,10 +270,28 @@ def test_evaluation_is_split_over_the_processes_and_merged_exactly(tmp_path):
             assert v == pytest.approx(one[k], rel=1e-12, abs=1e-12), k
 
 
-def _two_ranks(script: str, out: str) -> None:
+def test_a_failed_share_of_the_evaluation_stops_both_processes_naming_it(tmp_path):
+    """A batch that raises on process 1 during evaluate(dist=...): both processes raise (process
+    0 naming process 1 and the error), neither waits for the other's share in the gather."""
+    out = str(tmp_path / "f")
+    t0 = time.monotonic()
+    _two_ranks("_shared_eval.py", out, {"RISKMM_EVAL_FAIL": "1"})
+    assert time.monotonic() - t0 < 120
+    res = [json.loads(Path(f"{out}{r}.json").read_text()) for r in range(2)]
+    assert res[1]["error"] == "ValueError: toy: a broken sample"
+    assert res[0]["error"] == "ValueError: process 1 of 2 failed: toy: a broken sample"
+
+
+def _two_ranks(script: str, out: str, extra_env: dict | None = None) -> None:
     """Runs tests/<script> OUT as 2 gloo ranks on this host (no agent) and waits for both."""
     port = _free_port()
-    env = {**ENV, "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+    env = {
+        **ENV,
+        **(extra_env or {}),
+        "WORLD_SIZE": "2",
+        "MASTER_ADDR": "127.0.0.1",
+        "MASTER_PORT": str(port),
+    }
     procs = [
         subprocess.Popen(
             [sys.executable, str(HERE / script), out],

@@ -355,28 +355,38 @@ def _accumulate(
     share = -(-len(every) // world)
     starts = every[rank * share : (rank + 1) * share]
     sig = _decode_signature(model)
-    for start in tqdm(starts, desc=desc, unit="batch", disable=not progress):
-        idx = list(range(start, min(start + batch_size, len(source))))
-        batch = to_device(source.batch(idx), device)
-        tees = [accs.tees(str(s)) for s in batch["scenario"]]
-        key = None if perception is None else _batch_key(batch)
-        outputs, dets = _forward(model, batch, perception, key, device, accs)
-        # What depends only on the batch and the shared perception is computed once per batch
-        # and kept in ``perception`` (the same numbers for every model sharing it): the
-        # detection / prediction terms (given the decoding settings), the occupancy terms of a
-        # perception that includes the occupancy head, the references' planning terms and the
-        # conflict cells.
-        memo = _Memo(perception, key)
-        _add_detections(tees, dets, outputs, model, batch, cfg, memo.at("detection", sig))
-        shared_occ = perception is not None and "occupancy" in perception[key]
-        _add_occupancy(tees, outputs, batch, memo.at("occupancy") if shared_occ else _Memo())
-        _add_planning(tees, outputs, batch, cfg, memo.at("references"))
-        risk_map = getattr(model, "risk_map", None)
-        accs.has_risk |= _add_risk(tees, outputs, batch, risk_map, ref_maps, memo)
-        accs.bits.extend(_bits(outputs, batch, cfg, len(idx)))
+    risk_map = getattr(model, "risk_map", None)
+    error = None
+    try:
+        for start in tqdm(starts, desc=desc, unit="batch", disable=not progress):
+            idx = list(range(start, min(start + batch_size, len(source))))
+            batch = to_device(source.batch(idx), device)
+            tees = [accs.tees(str(s)) for s in batch["scenario"]]
+            key = None if perception is None else _batch_key(batch)
+            outputs, dets = _forward(model, batch, perception, key, device, accs)
+            # What depends only on the batch and the shared perception is computed once per batch
+            # and kept in ``perception`` (the same numbers for every model sharing it): the
+            # detection / prediction terms (given the decoding settings), the occupancy terms of a
+            # perception that includes the occupancy head, the references' planning terms and the
+            # conflict cells.
+            memo = _Memo(perception, key)
+            _add_detections(tees, dets, outputs, model, batch, cfg, memo.at("detection", sig))
+            shared_occ = perception is not None and "occupancy" in perception[key]
+            _add_occupancy(tees, outputs, batch, memo.at("occupancy") if shared_occ else _Memo())
+            _add_planning(tees, outputs, batch, cfg, memo.at("references"))
+            accs.has_risk |= _add_risk(tees, outputs, batch, risk_map, ref_maps, memo)
+            accs.bits.extend(_bits(outputs, batch, cfg, len(idx)))
+    except Exception as e:  # noqa: BLE001 - taken to the meeting point below with a peer
+        if world == 1:
+            raise
+        error = e
     if world > 1:
         import torch.distributed as td
 
+        from riskmm.engine.distributed import agree_on_failure
+
+        # a share that failed: every process raises here (naming it), none waits in the gather
+        agree_on_failure(dist, error)
         parts: list = [None] * world
         td.all_gather_object(parts, accs)
         accs = _Accumulators.merged(parts)
