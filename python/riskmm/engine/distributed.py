@@ -158,6 +158,7 @@ def average_gradients(params: Sequence[nn.Parameter], dist: Dist, failed: bool =
     seen = buf[-1 - len(params) :].tolist()  # the flags on the host: one sync, not one per tensor
     if seen[-1] > 0:
         return True
+    buf[: -1 - len(params)].div_(dist.world)  # one kernel for every gradient
     offset = 0
     for i, p in enumerate(params):
         n = p.numel()
@@ -167,7 +168,7 @@ def average_gradients(params: Sequence[nn.Parameter], dist: Dist, failed: bool =
             if not exists(p.grad) or p.grad.stride() != p.stride():
                 p.grad = torch.empty_like(p, memory_format=torch.preserve_format)
             view = _in_memory_order(p.grad, p)
-            view.copy_(buf[offset : offset + n].view(view.shape)).div_(dist.world)
+            view.copy_(buf[offset : offset + n].view(view.shape))
         offset += n
     return False
 

@@ -57,9 +57,10 @@ class CountSyncs(TorchDispatchMode):
             counter._count("tolist")
             return real(t, *args, **kwargs)
 
+        entered = super().__enter__()
         self._tolist = real
-        torch.Tensor.tolist = tolist
-        return super().__enter__()
+        torch.Tensor.tolist = tolist  # after the mode is on: a failed enter leaves it alone
+        return entered
 
     def __exit__(self, *exc):
         try:

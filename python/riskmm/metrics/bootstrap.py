@@ -19,11 +19,16 @@ from riskmm.metrics.accumulator import MetricAccumulator
 N_BOOT = 1000
 
 
+def _draw_counts(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
+    """``[n, k]`` int: how often each of ``k`` items is drawn in each of ``n`` draws of ``k``
+    with replacement."""
+    idx = rng.integers(0, k, size=(n, k))
+    return np.stack([np.bincount(row, minlength=k) for row in idx])
+
+
 def resample_counts(n_scenes: int, n: int = N_BOOT, seed: int = 0) -> np.ndarray:
     """``[n, n_scenes]`` int: how often each scene is drawn in each resample."""
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n_scenes, size=(n, n_scenes))
-    return np.stack([np.bincount(row, minlength=n_scenes) for row in idx])
+    return _draw_counts(np.random.default_rng(seed), n_scenes, n)
 
 
 def bootstrap(
@@ -51,11 +56,9 @@ def resample_plan(
     "the resample draws seeds and scenes together"). The scene draws are
     :func:`resample_counts`'s for the same ``seed``; the seed draws come from their own generator
     (``[seed, 1]``), so adding seeds does not change which scenes a resample draws."""
-    scenes = resample_counts(n_scenes, n, seed)
-    rng = np.random.default_rng([seed, 1])
-    idx = rng.integers(0, n_seeds, size=(n, n_seeds))
-    seeds = np.stack([np.bincount(row, minlength=n_seeds) for row in idx])
-    return scenes, seeds
+    return resample_counts(n_scenes, n, seed), _draw_counts(
+        np.random.default_rng([seed, 1]), n_seeds, n
+    )
 
 
 def ratio_table(scenes: Sequence[MetricAccumulator], keys: Sequence[str]) -> dict[str, np.ndarray]:
@@ -89,6 +92,14 @@ def ratio_bootstrap(
     resample's value is the mean over the drawn seeds (with multiplicity) of each drawn seed's
     value on the drawn scenes; None: the plain mean over the tables."""
     sc = np.asarray(scene_counts, np.float64)
+    if not tables:
+        raise ValueError("tables: expected at least one ratio_table (one per seed)")
+    for k in keys:
+        sizes = {t[k].shape[0] for t in tables}
+        if sizes != {sc.shape[-1]}:
+            raise ValueError(
+                f"tables: {k!r} has {sorted(sizes)} scenes, scene_counts draws {sc.shape[-1]}"
+            )
     out = {}
     for k in keys:
         num = np.stack([t[k][:, 0] for t in tables], 1)  # [n_scenes, S]

@@ -48,11 +48,10 @@ def _near_cells_windowed(agents, av, centres, grid) -> torch.Tensor:
     cen = centres.to(pts.dtype)[flat]  # [B, A, K, O, 2]
     close = (cen - pts[..., None, :]).norm(dim=-1) <= CELL_RADIUS
     hit = inside & close
-    out = torch.zeros(b_n, n_a, h * w, dtype=torch.bool, device=agents.device)
-    bi = torch.arange(b_n, device=agents.device)[:, None, None, None].expand_as(hit)
-    ai = torch.arange(n_a, device=agents.device)[None, :, None, None].expand_as(hit)
-    out[bi[hit], ai[hit], flat[hit]] = True
-    return out
+    # a scatter into one spare cell for the misses: no boolean index, so no host sync on a GPU
+    out = torch.zeros(b_n, n_a, h * w + 1, dtype=torch.bool, device=agents.device)
+    out.scatter_(2, torch.where(hit, flat, h * w).reshape(b_n, n_a, -1), True)
+    return out[..., : h * w].contiguous()
 
 
 def conflict_cells(
