@@ -157,7 +157,9 @@ def train_step_fn(cfg, device, host_batch, marks: StageMarks):
     model = marks.model
     params = [p for p in model.parameters() if p.requires_grad]
     fused = True if device.type == "cuda" else None
-    opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=0.01, fused=fused)
+    opt = torch.optim.AdamW(
+        params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, fused=fused
+    )
     state = TrainState(
         model=model,
         optimizer=opt,

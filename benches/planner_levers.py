@@ -44,6 +44,7 @@ from riskmm.config import apply_overrides  # noqa: E402
 from riskmm.data import V2XSampleDataset  # noqa: E402
 from riskmm.engine import SampleSource, evaluate, load_checkpoint, load_split, train  # noqa: E402
 from riskmm.engine.evaluation import (  # noqa: E402
+    _batch_key,
     gaussian_map,
     mean_ego_risk_map,
     perception_outputs,
@@ -83,7 +84,7 @@ def breakdown(model, source: SampleSource, perception: dict, risk_override=None)
         for start in range(0, len(source), 8):
             idx = list(range(start, min(start + 8, len(source))))
             batch = source.batch(idx)
-            key = tuple(zip(batch["scenario"], batch["ego_id"], batch["timestamp"], strict=True))
+            key = _batch_key(batch)  # the shared-perception key of riskmm.engine.evaluation
             if key not in perception:
                 perception[key] = perception_outputs(model, batch)
             out = model(batch, stage=2, features=perception[key])

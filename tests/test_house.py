@@ -115,6 +115,18 @@ def test_bad_input_is_one_line_with_exit_code_2(args):
     assert len(lines) == 1 and lines[0].startswith(f"riskmm {args[0]}: error: "), r.stderr[-2000:]
 
 
+@pytest.mark.parametrize(
+    "override, says",
+    [("train.feature_cache=false", "feature_cache"), ("train.seed=3", "train.seed")],
+)
+def test_a_demo_override_the_study_cannot_run_with_is_refused_at_once(tmp_path, override, says):
+    r = _cli("demo", "--out", str(tmp_path / "d"), "--quick", "--set", override)
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("riskmm demo: error: "), r.stderr[-2000:]
+    assert says in lines[0] and not (tmp_path / "d" / "data").exists()
+
+
 def test_set_takes_several_pairs_after_one_flag():
     from riskmm.cli import build_parser
 

@@ -44,6 +44,7 @@ import os
 import shutil
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -215,17 +216,13 @@ class _Study:
         s = self.seed if seed is None else seed
         return load_config("demo", [*self.s.overrides, *self.overrides, *extra, f"train.seed={s}"])
 
+    @contextmanager
     def timed(self, key: str):
-        study = self
-
-        class _T:
-            def __enter__(self):
-                self.t = time.perf_counter()
-
-            def __exit__(self, *exc):
-                study.timing[key] = study.timing.get(key, 0.0) + time.perf_counter() - self.t
-
-        return _T()
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timing[key] = self.timing.get(key, 0.0) + time.perf_counter() - t
 
 
 def run_demo(
@@ -252,6 +249,7 @@ def run_demo(
     st = _Study(
         out, QUICK if quick else FULL, seed, overrides, progress, model_factory or build_model
     )
+    _check_overrides(st)
     st.dist = setup_distributed()  # one process; the GPU when there is one, else the CPU
     t_all = time.perf_counter()
     with st.timed("synth"):
@@ -309,12 +307,29 @@ def _load_sources(st: _Study, base: Config) -> None:
         st.train_src = load_split(st.out / "data", "train", base, progress=st.progress)
     bar = None if st.progress else False
     test_ds = V2XSampleDataset(st.out / "data", "test", base.data, progress=bar)
+    if len(test_ds) == 0:
+        raise ValueError(f"{st.out / 'data'}: no samples in split 'test' (data.history too long?)")
     keep = list(range(len(test_ds)))
     if st.s.eval_samples is not None and len(keep) > st.s.eval_samples:
         keep = np.linspace(0, len(keep) - 1, st.s.eval_samples).round().astype(int).tolist()
     st.test_keep = keep
     st.test_src = SampleSource(Subset(test_ds, keep), in_memory=True)
     st.say(f"{len(st.train_src)} train and {len(st.test_src)} test samples in memory")
+
+
+def _check_overrides(st: _Study) -> None:
+    """What the study cannot run with, refused before any work (only --out exists)."""
+    cfg = st.config()
+    if not (cfg.train.freeze_perception and cfg.train.feature_cache):
+        raise ValueError(
+            "--set / overrides: the demo's planner rows share one frozen, cached perception "
+            "(train.freeze_perception and train.feature_cache must stay true)"
+        )
+    if any(o.split("=", 1)[0].strip() == "train.seed" for o in st.overrides):
+        raise ValueError(
+            "--set / overrides: train.seed is set by the demo (stage-2 seeds "
+            f"{', '.join(map(str, st.s.seeds))}); --seed sets the synthesis seed"
+        )
 
 
 def _train_perception(st: _Study, name: str) -> None:
@@ -439,8 +454,8 @@ def _assemble(st: _Study, base: Config, latency: dict) -> dict:
     scene_c, seed_c = resample_plan(n_scenes, len(seeds), st.s.n_boot, 0)
     rk = MetricAccumulator.RATIO_KEYS
 
-    def tables(results_by_seed, key="metrics"):
-        return [results_by_seed[s]["ratio_tables"][key] for s in seeds]
+    def tables(results_by_seed):
+        return [results_by_seed[s]["ratio_tables"]["metrics"] for s in seeds]
 
     rows, ci, boots, per_seed = {}, {}, {}, {}
 
@@ -488,7 +503,7 @@ def _assemble(st: _Study, base: Config, latency: dict) -> dict:
         if name == "gt_trajectory":
             rows[name] = dict(ref["references"][name])
             gt = ref.get("bootstrap", {}).get("gt_trajectory", {})
-            boots[name] = {k: v for k, v in gt.items()}
+            boots[name] = dict(gt)
             ci[name] = {k: ci95(v) for k, v in gt.items()}
             continue
         add_row(name, [ref["ratio_tables"][name]], ref["references"][name])
@@ -620,6 +635,7 @@ def _closed_loop(st: _Study) -> dict:
         run_policies,
         synth_for_drive,
     )
+    from riskmm.report.tables import json_safe
 
     first = st.s.seeds[0]
     policies: dict = {"expert": "expert"}
@@ -646,7 +662,7 @@ def _closed_loop(st: _Study) -> dict:
         "stage2_seed": first,
     }
     rep = closed_loop_report(eps, settings, CLOSED_LOOP_CLAIMS)
-    (st.out / "closed_loop.json").write_text(json.dumps(rep, indent=2))
+    (st.out / "closed_loop.json").write_text(json.dumps(json_safe(rep), indent=2))
     ep = eps["riskmm"][0]
     if ep.frames:
         animate(

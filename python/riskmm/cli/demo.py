@@ -12,12 +12,14 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "demo",
         help="synthesise scenes, train riskmm and its baselines, evaluate, write a report",
-        description="Synthesises a V2X set (cached under DIR/data), trains riskmm, ego_only, "
-        "riskmm_star, cnn_planner and cnn_residual, evaluates them with 95 %% bootstrap "
-        "intervals, the constant-velocity and GT-trajectory references and the uniform-map "
-        "ablation on the test split, decides the expected orderings by paired bootstrap and "
-        "writes DIR/report.md, DIR/report.json and DIR/figures/. About 20 minutes on 2 CPU "
-        "cores; --quick about 1.",
+        description="Synthesises a V2X set (cached under DIR/data; train / validate / test), "
+        "trains the riskmm and ego_only perceptions, then riskmm, riskmm_star, ego_only, "
+        "cnn_planner and cnn_residual with three stage-2 seeds each, evaluates them on the test "
+        "split with the route_cv, constant-velocity and GT-trajectory references, the reference "
+        "maps and the mean-map / uniform-map ablations, decides the expected orderings by a "
+        "paired bootstrap over test scenes and seeds, drives them in closed loop, and writes "
+        "DIR/report.md, DIR/report.json, DIR/closed_loop.json and DIR/figures/. About 17 "
+        "minutes on 2 CPU cores; --quick about 1. --seed is the synthesis seed.",
     )
     p.add_argument("--out", default="runs/demo", metavar="DIR")
     p.add_argument("--quick", action="store_true", help="a small CI-sized run")

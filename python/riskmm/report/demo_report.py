@@ -136,9 +136,9 @@ def _seed_table(rep: dict) -> list[str]:
     return lines
 
 
-def _orderings(rep: dict) -> list[str]:
+def _orderings(ordering: dict) -> list[str]:
     lines = ["| claim | difference | 95 % interval | verdict |", "|---|---|---|---|"]
-    for k, v in rep["ordering"].items():
+    for k, v in ordering.items():
         verdict = "**held**" if v["held"] else "not shown"
         lines.append(
             f"| {k} | {_num(v['diff'])} | [{_num(v['ci95'][0])}, {_num(v['ci95'][1])}] "
@@ -206,7 +206,7 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
         "",
         "## Expected orderings (paired bootstrap of the difference)",
         "",
-        *_orderings(rep),
+        *_orderings(rep["ordering"]),
         "",
         "A claim holds only when the interval of its difference (the same resampled scenes and "
         "seeds for both sides) excludes 0; otherwise it is *not shown* by this run, whatever "
@@ -321,15 +321,8 @@ def report_md(rep: dict, metrics, markdown_table) -> str:
             "",
             closed_loop_table(cl),
             "",
-            "| claim | difference | 95 % interval | verdict |",
-            "|---|---|---|---|",
+            *_orderings(cl.get("orderings", {})),
         ]
-        for k, v in cl.get("orderings", {}).items():
-            verdict = "**held**" if v["held"] else "not shown"
-            lines.append(
-                f"| {k} | {_num(v['diff'])} | [{_num(v['ci95'][0])}, {_num(v['ci95'][1])}] "
-                f"| {verdict} |"
-            )
         if cl.get("gif"):
             lines += ["", f"![closed loop]({cl['gif']})"]
         lines += [""]
