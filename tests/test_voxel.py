@@ -807,3 +807,27 @@ def test_batch_twins_fall_back_where_cloud_and_cell_overflow_one_key():
     got = ops.voxelize_batch(clouds_, voxel_size=vs, pc_range=pr, max_points=2, max_voxels=10)
     twin = ops.voxel._batch_torch(clouds_, vs, pr, 2, 10)
     assert all(torch.equal(a, b) for a, b in zip(got, twin, strict=True))
+
+
+@pytest.mark.parametrize(
+    "cloud, n_clouds, field",
+    [
+        ([0, 1, 0, 1], 2, "cloud"),  # not non-decreasing: the split would mix clouds
+        ([0, 0, 1, 2], 2, "cloud"),  # a cloud past n_clouds
+        ([-1, 0, 0, 1], 2, "cloud"),
+        ([0, 0, 1, 1], -1, "n_clouds"),
+        ([0, 0, 1, 1], 2.0, "n_clouds"),
+    ],
+)
+def test_packed_clouds_the_host_path_cannot_split_are_refused(cloud, n_clouds, field):
+    from riskmm.ops import voxelize_dynamic_packed
+
+    pts = torch.rand(4, 4) * 10.0
+    with pytest.raises(ValueError, match=field):
+        voxelize_dynamic_packed(
+            pts,
+            torch.tensor(cloud),
+            n_clouds,
+            voxel_size=(0.4, 0.4, 4.0),
+            pc_range=(0, 0, -3, 12.8, 12.8, 1),
+        )

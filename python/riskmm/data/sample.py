@@ -81,7 +81,7 @@ Workers: samples are identical for any ``num_workers``, forked or spawned.
 process (``riskmm.data.scene_cache``).
 
 ``skip_bad``: the frame YAMLs a sample needs from the agents (key frames, delayed frames and their
-history, the ego's speed neighbour) are read when the dataset is built (bad ones raise, or are
+history) are read when the dataset is built (bad ones raise, or are
 skipped and counted in one warning); other raw 10 Hz frames (neighbours for the other vehicles'
 speeds) when first needed (raise, or are skipped with a warning); a bad LiDAR file raises when its
 sample is built, or with ``skip_bad`` that history frame is marked invalid (empty cloud) and a
@@ -105,7 +105,7 @@ from riskmm.data._points import move_and_crop
 from riskmm.data.batching import collate, make_loader
 from riskmm.data.frame_io import Frame, Object, read_frame
 from riskmm.data.index import AgentIndex, cache_enabled, index_scenarios
-from riskmm.data.planner_vehicles import _speed_neighbour, planner_stage
+from riskmm.data.planner_vehicles import planner_stage
 from riskmm.data.points_io import read_points
 from riskmm.data.raster import (
     MapSegments,
@@ -264,8 +264,8 @@ class V2XSampleDataset(Dataset):
         # With the frame index (the default) no YAML is parsed here once its cache exists (the
         # first time, every YAML of the split is parsed, in parallel). Without it only the frames
         # the samples need are parsed here (key frames, each sample's delayed frames and their
-        # history, the ego's nearest raw neighbour for its speed); any other raw 10 Hz frame is
-        # parsed when a sample first asks for it (see ``_AgentFrames``).
+        # history); any other raw 10 Hz frame is parsed when a sample first asks for it (see
+        # ``_AgentFrames``).
         parsed = (
             index_scenarios(scenarios, progress=progress) if cache_enabled(index_cache) else None
         )
@@ -316,8 +316,7 @@ class V2XSampleDataset(Dataset):
             return present
 
         for aid, af in frames.items():
-            if aid == ego:
-                _speed_neighbour(t, loaded(af))
+            if aid == ego:  # the ego reads its key frames (speed from key frames): loaded above
                 continue
             # A candidate that turns out bad is dropped, and the next earlier one is tried.
             s = _sent_timestamp(af, t, d)

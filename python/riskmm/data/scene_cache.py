@@ -16,7 +16,6 @@ from riskmm.data.route import LaneGraph
 from riskmm.data.vector_map import VectorMap, iter_polylines, load_vector_map
 
 _CACHE_SIZE = 64
-_MAP_CACHE_SIZE = _CACHE_SIZE  # (its former name)
 _FILE_CACHE: OrderedDict[tuple, VectorMap] = OrderedDict()  # file identity -> the map
 _MAP_CACHE: OrderedDict[tuple, MapSegments] = OrderedDict()  # + segment settings -> segments
 _LANE_CACHE: OrderedDict[tuple, LaneGraph] = OrderedDict()  # file identity -> lane graph

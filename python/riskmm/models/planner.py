@@ -241,8 +241,6 @@ def collision_penalty(plan: torch.Tensor, batch: dict) -> torch.Tensor:
     not_self = (a_pose[:, :, 0, :2] - pose[:, None, :2]).norm(dim=-1) >= SELF_RADIUS
     a_valid = a_valid & not_self[..., None] & a_valid[..., :1]
     a_pose = torch.where(a_valid[..., None], a_pose, torch.zeros_like(a_pose))
-    if a_pose.shape[1] == 0:
-        return plan.sum() * 0
 
     # Which (agent, step) pairs CR flags on this plan (no gradient: a mask).
     with torch.no_grad():

@@ -414,7 +414,13 @@ def voxelize_dynamic_packed(
         )
     if cl.device != pts.device:
         raise ValueError(f"cloud: is on {cl.device}, points on {pts.device}")
+    if isinstance(n_clouds, bool) or not isinstance(n_clouds, int) or n_clouds < 0:
+        raise ValueError(f"n_clouds: expected an int >= 0, got {n_clouds!r}")
     if pts.device.type == "cpu" or not _one_key(n_clouds, vs, pr):
+        # the host path reads ``cloud`` anyway: its values are checked there (on a GPU the
+        # packed twin does not read them back, so they are the caller's promise)
+        if len(cl) and (int(cl[0]) < 0 or int(cl[-1]) >= n_clouds or bool((cl.diff() < 0).any())):
+            raise ValueError(f"cloud: expected non-decreasing values in [0, {n_clouds})")
         sizes = torch.bincount(cl, minlength=n_clouds)[:n_clouds].tolist()
         return voxelize_dynamic_batch(list(torch.split(pts, sizes)), voxel_size=vs, pc_range=pr)
     return _dynamic_packed_torch(pts, cl, vs, pr)
@@ -422,7 +428,8 @@ def voxelize_dynamic_packed(
 
 def _dynamic_packed_torch(pts, cloud, vs, pr) -> DynamicVoxels:
     """The packed twin (any device): the grid rule once over all points, voxels keyed by
-    (cloud, cell); no host round trip beyond the grid rule's own sizes."""
+    (cloud, cell) (by cell alone for ``cloud=None``: one cloud); no host round trip beyond the
+    grid rule's own sizes."""
     idx, vid, coords = _first_appearance(pts.detach(), vs, pr, cloud)
     point_voxel = torch.full((pts.shape[0],), -1, dtype=torch.int64, device=pts.device)
     point_voxel[idx] = vid
@@ -454,23 +461,16 @@ def _dynamic_batch_torch(pts, vs, pr) -> DynamicVoxels:
             pvs.append(torch.where(pv >= 0, pv + m, pv))
             m += c.shape[0]
         return torch.cat(coords), torch.cat(pvs)
-    cat, cloud = _packed(pts)
-    idx, vid, coords = _first_appearance(cat, vs, pr, cloud)
-    point_voxel = torch.full((cat.shape[0],), -1, dtype=torch.int64, device=cat.device)
-    point_voxel[idx] = vid
-    return coords.to(torch.int32), point_voxel
+    return _dynamic_packed_torch(*_packed(pts), vs, pr)
 
 
 def voxelize_dynamic_torch(
     points: torch.Tensor, *, voxel_size: Sequence[float], pc_range: Sequence[float]
 ) -> DynamicVoxels:
     """Pure-torch twin of :func:`voxelize_dynamic` (any device, vectorised, same result)."""
-    pts = _check_points(points).detach()
+    pts = _check_points(points)
     vs, pr = _config(voxel_size, pc_range)
-    idx, vid, coords = _first_appearance(pts, vs, pr)
-    point_voxel = torch.full((pts.shape[0],), -1, dtype=torch.int64, device=pts.device)
-    point_voxel[idx] = vid
-    return coords.to(torch.int32), point_voxel
+    return _dynamic_packed_torch(pts, None, vs, pr)  # one cloud: keyed by cell alone
 
 
 def _check_point_voxel(point_voxel: object, name: str = "point_voxel") -> torch.Tensor:
