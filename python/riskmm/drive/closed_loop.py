@@ -144,7 +144,7 @@ def run_episode(
         control = None if expert else tracker.control(world.state, world.time)
         rec = world.step(control)
         records.append(rec)
-        s_path.append(world.ego_s())
+        s_path.append(float(world.ego.s))  # the step's own projection onto the route
         if (step + 1) % KEY_STEP == 0:
             key_objects.append(rec.objects)
             key_states.append(rec.ego.copy())
@@ -195,7 +195,6 @@ def episode_metrics(
     first = next((r for r in records if r.collision), None)
     at_fault = bool(first.at_fault) if first is not None else False
     drivable = any(r.off_road for r in records)
-    d_policy = s_path[-1] - s_path[0]
     if expert_s is None:
         progress = 1.0
     else:
@@ -203,7 +202,6 @@ def episode_metrics(
         d_expert = expert_s[n] - expert_s[0]
         d_mine = s_path[n] - s_path[0]
         progress = 1.0 if d_expert < 1.0 else float(np.clip(d_mine / d_expert, 0.0, 1.0))
-    del d_policy
     ttc_ok = _ttc_ok(key_states, key_objects, ego_size)
     comfort = _comfort(records)
     score = (1 - at_fault) * (1 - drivable) * (5 * progress + 5 * ttc_ok + 2 * comfort) / 12

@@ -48,12 +48,12 @@ from riskmm.data.synth.scene import (
     setup_scene,
 )
 from riskmm.data.synth.traffic import DT, LabelledObject
+from riskmm.models.planner import MIN_WHEELBASE, WHEELBASE_RATIO
 from riskmm.ops.lidar import uniform_beams
 
 EGO_ID = 1  # the ego is CAV 1 (track id = agent id)
 SUBSTEPS = 10  # RK4 sub-steps per 0.1 s step
 DRIVABLE_MARGIN = 0.5  # m beyond half a lane width still counts as road (a shoulder)
-WHEELBASE_RATIO = 0.6  # as riskmm.models.planner
 
 
 def bicycle_step(
@@ -171,7 +171,7 @@ class World:
         self.ego = next(v for v in self.traffic.vehicles if v.track_id == EGO_ID)
         self.route = self.net.routes[self.ego.route]
         self.step_count = 0
-        self.wheelbase = max(WHEELBASE_RATIO * self.ego.length, 0.5)
+        self.wheelbase = max(WHEELBASE_RATIO * self.ego.length, MIN_WHEELBASE)  # the planner's
         x, y, yaw = self.route.pose_at(self.ego.s)
         self.state = np.array([x, y, yaw, self.ego.v], np.float64)
         self.s_start = float(self.ego.s)
